@@ -1,0 +1,255 @@
+"""``cellctl.toml``: the schema, its defaults (the simulated UR10e cell) and its validation.
+
+Every section is a frozen dataclass; each field may carry ``meta(...)`` with a range, a set
+of choices, a fixed length and a one-line doc. ``load_config`` rejects unknown keys and
+out-of-range values with a :class:`ConfigError` that names the dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type or out of range."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+
+
+def meta(
+    doc: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+    length: int | None = None,
+) -> dict[str, Any]:
+    """Field metadata: documentation, inclusive range, allowed values, list length."""
+    return {"doc": doc, "lo": lo, "hi": hi, "choices": choices, "length": length}
+
+
+def _f(default: Any, doc: str = "", **limits: Any) -> Any:
+    """A dataclass field with a default and validation metadata."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: json.loads(json.dumps(default)), metadata=meta(doc, **limits))
+    return field(default=default, metadata=meta(doc, **limits))
+
+
+# ---------------------------------------------------------------------------------- sections
+@dataclass(frozen=True)
+class RobotConfig:
+    model: str = _f("ur10e", "robot model", choices=("ur10e",))
+    host: str = _f("127.0.0.1", "controller address (a real UR10e or `cellctl sim`)")
+    rtde_port: int = _f(30004, "RTDE port", lo=1, hi=65535)
+    dashboard_port: int = _f(29999, "Dashboard server port", lo=1, hi=65535)
+    script_port: int = _f(30002, "secondary interface port for the control program", lo=1, hi=65535)
+    tool_offset_xyz_m: list[float] = _f([0.0, 0.0, 0.0], "TCP offset from the flange", length=3)
+    tool_offset_rpy_rad: list[float] = _f([0.0, 0.0, 0.0], "TCP rotation (roll, pitch, yaw)", length=3)
+    payload_kg: float = _f(1.0, "tool + payload mass", lo=0.0, hi=12.5)
+    watchdog_min_frequency_hz: float = _f(100.0, "robot-side RTDE watchdog minimum input rate", lo=10.0, hi=500.0)
+    connect_timeout_s: float = _f(5.0, "timeout of each connection step", lo=0.1, hi=120.0)
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    qd_max_rad_s: list[float] = _f(
+        [2.094, 2.094, 3.142, 3.142, 3.142, 3.142], "joint speed limits", length=6, lo=0.0, hi=3.2
+    )
+    qdd_max_rad_s2: list[float] = _f([5.0] * 6, "hard cap on commanded joint acceleration", length=6, lo=0.1, hi=40.0)
+    qddd_max_rad_s3: list[float] = _f([50.0] * 6, "joint jerk limits of planned motion", length=6, lo=1.0, hi=5000.0)
+    qd_nominal_rad_s: float = _f(1.05, "planned speed of the leading joint (movej default)", lo=0.01, hi=3.2)
+    qdd_nominal_rad_s2: float = _f(1.4, "planned acceleration of the leading joint", lo=0.01, hi=40.0)
+
+
+@dataclass(frozen=True)
+class SsmConfig:
+    v_human_m_s: float = _f(1.6, "assumed human approach speed (ISO/TS 15066 default)", lo=0.0, hi=5.0)
+    t_react_s: float = _f(0.15, "reaction time of the chain, excluding the stop", lo=0.0, hi=2.0)
+    t_ctrl_s: float = _f(0.002, "control period over which one command is applied", lo=0.0005, hi=0.1)
+    a_brake_m_s2: float = _f(2.5, "deceleration towards the person the robot can achieve", lo=0.01, hi=20.0)
+    c_intrusion_m: float = _f(0.10, "intrusion distance C", lo=0.0, hi=2.0)
+    z_human_m: float = _f(0.05, "human position uncertainty Z_d", lo=0.0, hi=1.0)
+    z_robot_m: float = _f(0.01, "robot position uncertainty Z_r", lo=0.0, hi=0.5)
+    solver: str = _f("closed_form", "scaling LP solver", choices=("closed_form", "piqp"))
+    resume_margin_m_s: float = _f(0.05, "v_lim every pair must exceed to leave a protective stop", lo=0.0, hi=2.0)
+
+
+@dataclass(frozen=True)
+class CapsulesConfig:
+    tool_length_m: float = _f(0.15, "tool + payload capsule length along the tool z axis", lo=0.0, hi=1.0)
+    tool_radius_m: float = _f(0.06, "tool + payload capsule radius", lo=0.0, hi=0.5)
+    radius_overrides_m: dict[str, float] = _f({}, "per-link capsule radius overrides by name")
+
+
+@dataclass(frozen=True)
+class HumanConfig:
+    max_age_s: float = _f(0.1, "human data older than this counts as a human at the robot", lo=0.001, hi=5.0)
+    workspace_min_m: list[float] = _f([-3.0, -3.0, -0.5], "tracked-space box, base frame", length=3)
+    workspace_max_m: list[float] = _f([3.0, 3.0, 2.5], "tracked-space box, base frame", length=3)
+    default_radius_m: float = _f(0.1, "radius of a keypoint given without one", lo=0.0, hi=1.0)
+    source: str = _f("sim", "human tracking source", choices=("sim", "udp", "websocket"))
+    feed_port: int = _f(30400, "port of the network human feed", lo=1, hi=65535)
+
+
+# Sections below are owned by the parts that use them; they grow with those parts.
+@dataclass(frozen=True)
+class LoopConfig:
+    tracking_gain_per_s: float = _f(5.0, "K of the path-tracking correction", lo=0.0, hi=100.0)
+    max_correction_rad_s: float = _f(0.2, "bound on the tracking correction", lo=0.0, hi=3.0)
+    telemetry_slots: int = _f(4096, "ring-buffer length of the telemetry", lo=16, hi=1_000_000)
+    realtime: bool = _f(True, "ask the OS for real-time priority and a pinned core")
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    enabled: bool = _f(True, "run the predictive simulator")
+
+
+@dataclass(frozen=True)
+class VoiceConfig:
+    mode: str = _f(
+        "local", "webhook verification: Amazon signatures or a local bearer token", choices=("production", "local")
+    )
+    bind_host: str = _f("127.0.0.1", "address the web API binds to")
+    port: int = _f(8080, "web API port", lo=1, hi=65535)
+
+
+@dataclass(frozen=True)
+class GesturesConfig:
+    confidence_threshold: float = _f(0.7, "below this a gesture counts as no gesture", lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    window_s: float = _f(2.0, "recognition window opened by the first input", lo=0.1, hi=30.0)
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    areas: dict[str, list[float]] = _f(
+        {"left": [0.6, 0.45, 0.0], "center": [0.75, 0.0, 0.0], "right": [0.6, -0.45, 0.0]},
+        "named hand-over areas on the table: centre (x, y, z) in the base frame",
+    )
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    ssm: SsmConfig = field(default_factory=SsmConfig)
+    capsules: CapsulesConfig = field(default_factory=CapsulesConfig)
+    human: HumanConfig = field(default_factory=HumanConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    voice: VoiceConfig = field(default_factory=VoiceConfig)
+    gestures: GesturesConfig = field(default_factory=GesturesConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+
+    def digest(self) -> str:
+        """SHA-256 of the effective configuration (for traces and logs)."""
+        text = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------------- parsing
+def load_config(path: str | Path | None = None) -> CellConfig:
+    """Parse and validate a ``cellctl.toml``; ``None`` gives the defaults."""
+    if path is None:
+        return CellConfig()
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    return parse_config(raw)
+
+
+def parse_config(raw: dict[str, Any]) -> CellConfig:
+    """Validate a parsed TOML document into a :class:`CellConfig`."""
+    return _build(CellConfig, raw, "")
+
+
+def _build(cls: type, raw: Any, prefix: str) -> Any:
+    if not isinstance(raw, dict):
+        raise ConfigError(prefix or "<root>", f"expected a table, got {type(raw).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        key = f"{prefix}{unknown[0]}"
+        raise ConfigError(key, f"unknown key (known: {', '.join(sorted(fields))})")
+    values = {}
+    for name, value in raw.items():
+        key = f"{prefix}{name}"
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            values[name] = _build(hint, value, key + ".")
+        else:
+            values[name] = _check(key, value, hint, fields[name].metadata)
+    return cls(**values)
+
+
+def _check(key: str, value: Any, hint: Any, info: typing.Mapping[str, Any]) -> Any:
+    value = _coerce(key, value, hint)
+    items = value if isinstance(value, list) else list(value.values()) if isinstance(value, dict) else [value]
+    if info.get("length") is not None and len(value) != info["length"]:
+        raise ConfigError(key, f"expected {info['length']} values, got {len(value)}")
+    if info.get("choices") is not None and value not in info["choices"]:
+        raise ConfigError(key, f"{value!r} is not one of {', '.join(map(repr, info['choices']))}")
+    for item in items:
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ConfigError(key, f"{item} is not a finite number")
+        lo, hi = info.get("lo"), info.get("hi")
+        if isinstance(item, (int, float)) and not isinstance(item, bool):
+            if lo is not None and item < lo:
+                raise ConfigError(key, f"{item} is below the minimum {lo}")
+            if hi is not None and item > hi:
+                raise ConfigError(key, f"{item} is above the maximum {hi}")
+    return value
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if value is None else _coerce(key, value, options[0])
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(key, f"expected a list, got {type(value).__name__}")
+        (item_hint,) = typing.get_args(hint)
+        return [_coerce(f"{key}[{i}]", v, item_hint) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"expected a table, got {type(value).__name__}")
+        _key_hint, item_hint = typing.get_args(hint)
+        return {k: _coerce(f"{key}.{k}", v, item_hint) for k, v in value.items()}
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    raise ConfigError(key, f"unsupported type {hint}")

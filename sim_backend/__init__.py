@@ -1,0 +1,1 @@
+"""Simulated UR10e controller and operator, served on the wire."""
