@@ -56,8 +56,13 @@ class RobotConfig:
     tool_offset_xyz_m: list[float] = _f([0.0, 0.0, 0.0], "TCP offset from the flange", length=3)
     tool_offset_rpy_rad: list[float] = _f([0.0, 0.0, 0.0], "TCP rotation (roll, pitch, yaw)", length=3)
     payload_kg: float = _f(1.0, "tool + payload mass", lo=0.0, hi=12.5)
-    watchdog_min_frequency_hz: float = _f(100.0, "robot-side RTDE watchdog minimum input rate", lo=10.0, hi=500.0)
+    watchdog_min_frequency_hz: float = _f(
+        62.5, "robot-side RTDE watchdog minimum input rate (16 ms + one 2 ms cycle < 20 ms)", lo=10.0, hi=500.0
+    )
     connect_timeout_s: float = _f(5.0, "timeout of each connection step", lo=0.1, hi=120.0)
+    program_start_timeout_s: float = _f(5.0, "wait for the uploaded control program to answer", lo=0.5, hi=60.0)
+    speedj_time_s: float = _f(0.002, "speedj t passed to the robot (one e-Series cycle)", lo=0.002, hi=0.1)
+    stop_decel_rad_s2: float = _f(4.0, "deceleration of a commanded stop (leading joint)", lo=0.1, hi=40.0)
 
 
 @dataclass(frozen=True)
@@ -97,8 +102,17 @@ class HumanConfig:
     workspace_min_m: list[float] = _f([-3.0, -3.0, -0.5], "tracked-space box, base frame", length=3)
     workspace_max_m: list[float] = _f([3.0, 3.0, 2.5], "tracked-space box, base frame", length=3)
     default_radius_m: float = _f(0.1, "radius of a keypoint given without one", lo=0.0, hi=1.0)
-    source: str = _f("sim", "human tracking source", choices=("sim", "udp", "websocket"))
+    source: str = _f("sim", "human tracking source: the simulated operator, or the UDP feed", choices=("sim", "udp"))
     feed_port: int = _f(30400, "port of the network human feed", lo=1, hi=65535)
+    feed_bind_host: str = _f("127.0.0.1", "address the UDP human feed binds to (the tracker PC's route on a cell)")
+    feed_clock: str = _f(
+        "shared", "how feed timestamps map to this PC's clock (docs/tracking.md)",
+        choices=("shared", "estimated", "receive"),
+    )  # fmt: skip
+    feed_latency_s: float = _f(0.0, "tracker latency assumed when feed_clock = 'receive'", lo=0.0, hi=1.0)
+    sim_scene: str = _f("demo", "simulated operator's scene", choices=("demo", "random"))
+    sim_seed: int = _f(0, "seed of the simulated operator's random scene", lo=0, hi=2**31 - 1)
+    sim_rate_hz: float = _f(50.0, "sample rate of the simulated operator (like a tracker)", lo=1.0, hi=1000.0)
 
 
 # Sections below are owned by the parts that use them; they grow with those parts.
@@ -108,6 +122,26 @@ class LoopConfig:
     max_correction_rad_s: float = _f(0.2, "bound on the tracking correction", lo=0.0, hi=3.0)
     telemetry_slots: int = _f(4096, "ring-buffer length of the telemetry", lo=16, hi=1_000_000)
     realtime: bool = _f(True, "ask the OS for real-time priority and a pinned core")
+    rt_priority: int = _f(50, "SCHED_FIFO priority of the loop process", lo=1, hi=99)
+    cpu: int = _f(-1, "CPU core the loop is pinned to (-1: the last core it may use)", lo=-1, hi=1023)
+    speedj_accel_rad_s2: float = _f(5.0, "speedj acceleration (leading joint) while tracking", lo=0.1, hi=40.0)
+    brake_accel_rad_s2: float = _f(
+        8.0, "speedj acceleration when braking (stop, pause, SSM override, fault)", lo=0.1, hi=40.0
+    )
+    path_end_tolerance_rad: float = _f(0.002, "largest joint error at which a finished path counts as done",
+                                       lo=1e-5, hi=0.5)
+    rest_speed_rad_s: float = _f(0.005, "joint speed below which the arm counts as at rest", lo=1e-5, hi=0.5)
+    join_tolerance_rad: float = _f(0.01, "a path whose first waypoint is farther from q starts at q", lo=1e-5, hi=1.0)
+    snapshot_rate_hz: float = _f(20.0, "rate of the predictor snapshots (0: none)", lo=0.0, hi=500.0)
+    gc_interval_s: float = _f(5.0, "manual gen-0 garbage collection while idle, between ticks (0: never)",
+                              lo=0.0, hi=3600.0)
+    max_human_parts: int = _f(16, "human capsules kept per tick in telemetry and trace", lo=1, hi=128)
+    mailbox_slots: int = _f(64, "mailbox length; a full mailbox drops the oldest command", lo=4, hi=4096)
+    max_commands_per_tick: int = _f(8, "mailbox messages handled per tick", lo=1, hi=256)
+    poses_rad: dict[str, list[float]] = _f(
+        {"home": [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], "zero": [0.0] * 6},
+        "named joint poses for goto commands",
+    )
 
 
 @dataclass(frozen=True)
@@ -122,16 +156,78 @@ class VoiceConfig:
     )
     bind_host: str = _f("127.0.0.1", "address the web API binds to")
     port: int = _f(8080, "web API port", lo=1, hi=65535)
+    skill_id: str = _f("", "Alexa skill id (amzn1.ask.skill....); required in production mode, checked in local if set")
+    token_env: str = _f("CELLCTL_TOKENS", "environment variable with bearer tokens: 'TOKEN=scope,scope;TOKEN2=scope'")
+    token_file_env: str = _f("CELLCTL_TOKEN_FILE", "environment variable naming a token file ('TOKEN scope,scope' lines)")
+    allowed_hosts: list[str] = _f(["127.0.0.1", "localhost", "::1"], "Host header allow-list (add tunnel/LAN names)")
+    cors_origins: list[str] = _f([], "browser origins allowed by CORS (explicit; '*' is refused)")
+    max_body_bytes: int = _f(65536, "largest request body accepted", lo=1024, hi=1_048_576)
+    rate_limit_per_s: float = _f(100.0, "sustained requests per second per client", lo=0.1, hi=100_000.0)
+    rate_burst: int = _f(200, "requests a client may send in a burst", lo=1, hi=1_000_000)
+    timestamp_tolerance_s: float = _f(150.0, "Alexa request timestamp window (Amazon: at most 150 s)", lo=1.0, hi=150.0)
+    replay_window_s: float = _f(300.0, "how long request ids and idempotency keys are remembered", lo=150.0, hi=86400.0)
+    prompt_expiry_s: float = _f(20.0, "default life of a robot prompt without an answer", lo=1.0, hi=600.0)
+    poll_interval_s: float = _f(0.05, "period of the robot-event poller and expiry sweep", lo=0.005, hi=5.0)
+    conversation_idle_s: float = _f(600.0, "an idle conversation is closed after this", lo=10.0, hi=86400.0)
+    max_conversations: int = _f(64, "open conversations kept; the least recently active is closed", lo=1, hi=10_000)
+    max_streams: int = _f(32, "concurrent SSE streams", lo=1, hi=1000)
+    sse_heartbeat_s: float = _f(15.0, "SSE keep-alive comment period", lo=0.1, hi=300.0)
+    notifier_url: str = _f("", "optional http(s) URL that receives robot prompts as JSON POSTs")
+    notifier_token_env: str = _f("CELLCTL_NOTIFIER_TOKEN", "environment variable with a bearer token for the notifier")
+    notifier_timeout_s: float = _f(2.0, "timeout of one notifier POST", lo=0.1, hi=30.0)
+    notifier_queue: int = _f(64, "notifier backlog; the oldest is dropped when full", lo=1, hi=10_000)
+    trust_store_path: str = _f("", "PEM bundle of roots for Alexa certificates ('' = certifi or the OS bundle)")
+    cert_fetch_timeout_s: float = _f(5.0, "timeout of fetching an Alexa certificate chain", lo=0.1, hi=30.0)
+    cert_cache_size: int = _f(16, "Alexa certificate chains kept in memory", lo=1, hi=1000)
+    audit_log_path: str = _f("", "append-only JSON-lines audit log ('' = in memory only)")
+    gesture_endpoint: bool = _f(True, "serve POST /v1/gestures (operator scope) for tests and integration")
 
 
 @dataclass(frozen=True)
 class GesturesConfig:
-    confidence_threshold: float = _f(0.7, "below this a gesture counts as no gesture", lo=0.0, hi=1.0)
+    confidence_threshold: float = _f(0.8, "below this a gesture counts as no gesture", lo=0.0, hi=1.0)
+    model_path: str = _f("", "gesture model (.pt with its .json beside it); empty = the model shipped in the package")
+    debounce_windows: int = _f(2, "consecutive confident windows that must agree before an event", lo=1, hi=30)
+    repeat_s: float = _f(2.0, "a gesture held this long is reported again", lo=0.1, hi=60.0)
+    max_frame_gap_s: float = _f(0.5, "a longer gap between frames restarts the sliding window", lo=0.05, hi=10.0)
+    threads: int = _f(1, "torch threads of the gesture process", lo=1, hi=64)
+    camera_index: int = _f(0, "OpenCV camera index of the camera source", lo=0, hi=64)
+    camera_mirrored: bool = _f(False, "the camera delivers a mirrored (selfie) image; un-mirrored once, at the camera")
+    camera_position_in_base_m: list[float] = _f([-0.3, 0.0, 0.9], "camera optical centre, base frame", length=3)
+    camera_target_in_base_m: list[float] = _f([1.35, 0.0, 0.5], "a point on the camera's optical axis", length=3)
+    operator_hip_in_base_m: list[float] = _f(
+        [1.35, 0.0, 0.2], "hip centre of the operator (places hip-centred world landmarks)", length=3
+    )
+    operator_zone_min_in_base_m: list[float] = _f(
+        [0.8, -1.5, -0.5], "gestures count only while the shoulder centre is in this box", length=3
+    )
+    operator_zone_max_in_base_m: list[float] = _f([3.0, 1.5, 1.5], "upper corner of the operator zone", length=3)
+    table_z_m: float = _f(0.0, "height of the table plane (normal +z) in the base frame", lo=-3.0, hi=3.0)
+    max_area_distance_m: float = _f(0.25, "a hit farther than this from every area gives no area", lo=0.01, hi=5.0)
+    max_ray_length_m: float = _f(3.0, "hits farther than this along the pointing ray are misses", lo=0.1, hi=20.0)
+    min_ray_table_angle_rad: float = _f(
+        0.1, "rays flatter than this to the table plane count as parallel (a miss)", lo=0.0, hi=1.5
+    )
+    visibility_threshold: float = _f(0.5, "pose landmarks below this visibility are not used for rays", lo=0.0, hi=1.0)
+    landmark_noise_m: float = _f(0.01, "1-sigma landmark position noise, for the pointing uncertainty", lo=0.0, hi=0.5)
+    pointing_bias_rad: float = _f(0.05, "1-sigma aiming error of a pointing person (uncertainty floor)", lo=0.0, hi=1.0)
+    pointing_filter_frames: int = _f(5, "median filter length of the pointing ray, frames", lo=1, hi=120)
+    area_hysteresis_m: float = _f(0.05, "a new area must be this much nearer before the target switches", lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
 class FusionConfig:
     window_s: float = _f(2.0, "recognition window opened by the first input", lo=0.1, hi=30.0)
+    grace_s: float = _f(0.1, "a window is decided this long after its end (inputs in flight)", lo=0.0, hi=2.0)
+    confidence_threshold: float = _f(0.8, "below this classifier probability the operator is asked", lo=0.0, hi=1.0)
+    model_path: str = _f("", "fusion model (.pt with its .json beside it); empty = the model shipped in the package")
+    fast_stop: bool = _f(True, "STOP and PAUSE gestures are sent at once, before the window closes")
+    clarify_expires_s: float = _f(20.0, "life of a 'Did you mean ...?' prompt and of its pending context",
+                                  lo=1.0, hi=600.0)  # fmt: skip
+    max_wait_s: float = _f(3600.0, "longest WAIT_TIME accepted; a longer one is asked back", lo=1.0, hi=86400.0)
+    max_input_age_s: float = _f(10.0, "inputs stamped longer ago than this are dropped as stale", lo=0.1, hi=600.0)
+    max_future_s: float = _f(1.0, "inputs stamped further ahead of the fusion clock are rejected", lo=0.0, hi=60.0)
+    queue_slots: int = _f(1024, "input queue length; a full queue drops the oldest input", lo=4, hi=1_000_000)
 
 
 @dataclass(frozen=True)

@@ -130,3 +130,40 @@ class PredictorWarning:
     text: str
     stamp_s: float = 0.0
     extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LoopEvent:
+    """Something the control loop reports (state change, rejected command, fault, warning, ...).
+
+    ``kind``: "ready" | "state" | "command" | "rejected" | "fault" | "warning" | "realtime" |
+    "exception" | "exit". ``state`` is the loop state after the event; ``data`` is JSON-able.
+    """
+
+    kind: str
+    stamp_s: float
+    state: str
+    text: str
+    data: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LoopSnapshot:
+    """What the predictor needs to roll a virtual robot forward from the real one.
+
+    The path is given by its waypoints (rebuild it with ``JointPath.from_waypoints`` and the
+    robot's limits) and ``trajectory_id``; ``s`` is the path parameter now. ``human`` is the
+    latest :class:`cellctl.safety.HumanState` (or None). Times on the loop's clock.
+    """
+
+    stamp_s: float
+    t_robot_s: float
+    state: str
+    trajectory_id: int | None
+    waypoints_rad: tuple[tuple[float, ...], ...]
+    s: float
+    s_end: float
+    q_rad: tuple[float, ...]
+    qd_rad_s: tuple[float, ...]
+    alpha: float
+    human: object = None

@@ -200,12 +200,20 @@ class Kinematics:
         self._pm = model.pin_model
         self._data = self._pm.createData()
         caps = model.capsules
+        self._n_caps = len(caps)
         self._bodies = [int(c.body) for c in caps]
         self._a_local = np.stack([c.a_local_m for c in caps])
         self._b_local = np.stack([c.b_local_m for c in caps])
         self._radius = np.array([c.radius_m for c in caps])
+        self._radius.flags.writeable = False
+        # End points a then b, homogeneous, as (2n, 4, 1) columns for one batched product.
+        ends = np.concatenate((self._a_local, self._b_local))
+        self._ends_local_h = np.concatenate((ends, np.ones((len(ends), 1))), axis=1)[:, :, None]
+        self._end_bodies = np.array(self._bodies * 2)
+        self._poses = np.zeros((7, 4, 4))  # joint placements; [0] is the fixed base
+        self._poses[0] = np.eye(4)
         # Joint j moves a capsule on body b iff j <= b: mask the Jacobian columns.
-        self._mask = (np.arange(1, 7)[None, :] <= np.array(self._bodies)[:, None])[:, None, :]
+        self._mask = (np.arange(1, 7)[None, :] <= np.array(self._bodies)[:, None])[:, None, :].astype(float)
 
     # -- single configuration ----------------------------------------------------------
     def frames(self, q: np.ndarray) -> np.ndarray:
@@ -226,17 +234,21 @@ class Kinematics:
         ).copy()
 
     def capsule_state(self, q: np.ndarray) -> CapsuleState:
-        """World end points of every capsule and their 3×6 point Jacobians."""
-        q = np.asarray(q, dtype=float)
-        pin.computeJointJacobians(self._pm, self._data, q)  # also runs forward kinematics
+        """World end points of every capsule and the masked spatial Jacobians of their bodies.
+
+        Kept to a handful of numpy calls (it runs every control cycle): one Pinocchio pass, one
+        batched product for all end points, one masked product per Jacobian half.
+        """
+        pin.computeJointJacobians(self._pm, self._data, np.asarray(q, dtype=float))  # runs FK too
         oMi = self._data.oMi
-        poses = np.stack([oMi[i].homogeneous for i in range(7)])[self._bodies]
-        a_m = np.einsum("nij,nj->ni", poses[:, :3, :3], self._a_local) + poses[:, :3, 3]
-        b_m = np.einsum("nij,nj->ni", poses[:, :3, :3], self._b_local) + poses[:, :3, 3]
+        poses = self._poses
+        poses[1:] = [oMi[i].homogeneous for i in range(1, 7)]
+        ends = (poses[self._end_bodies] @ self._ends_local_h)[:, :3, 0]  # (2n, 3), fresh array
+        n = self._n_caps
         world_jac = self._data.J  # spatial Jacobian at the world origin, WORLD frame
         return CapsuleState(
-            a_m=a_m,
-            b_m=b_m,
+            a_m=ends[:n],
+            b_m=ends[n:],
             radius_m=self._radius,
             jv=world_jac[:3] * self._mask,
             jw=world_jac[3:] * self._mask,

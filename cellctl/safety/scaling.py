@@ -1,0 +1,330 @@
+"""Velocity scaling along the path (paper eq. 7): the largest α ∈ [0, 1] that keeps every
+robot-capsule/human-capsule pair within its SSM bound and every joint within its velocity and
+acceleration limits, with the fallback policy of safety.md §5.6.
+
+Rows of ``a_k·α ≤ b_k`` (``d = q'(s)·ṡ``, the joint velocity at α = 1):
+
+* SSM, one per (robot capsule, human capsule) pair: ``a = J_ri·d``, ``b = v_lim``, with
+  ``J_ri = nᵀJ_v(p)`` at the closest robot point p and n the unit normal towards the closest human
+  point. The static base column has ``a = 0`` rows: it still counts (contact, negative bound).
+* velocity: ``±d_j·α ≤ q̇max_j``; acceleration over one control period ``t_ctrl``:
+  ``±(d_j·α − q̇_j)/t_ctrl ≤ q̈max_j`` (q̇ the measured joint velocity).
+
+Policy, in order:
+
+1. NaN or inf in any input ⇒ α = 0, ``solver_error``.
+2. Invalid human data (missing, stale, non-finite, out of workspace, malformed) ⇒ α = 0, ``human_invalid``.
+3. A pair in contact, a negative radicand (:data:`INSIDE`), or a negative bound on an approaching or
+   tangential pair (``J_ri·d ≥ −1e-9``) ⇒ protective stop, α = 0, latched; the latch is released
+   only when every pair has ``v_lim ≥ resume_margin`` (hysteresis).
+4. Otherwise the LP optimum α* = U (closed form, or PIQP with ``solver="piqp"``).
+5. Infeasible LP ⇒ the SSM rows win: the acceleration rows are dropped, ``α = max(0, U_hard)`` over
+   the SSM and velocity rows, ``accel_overridden`` and ``feasible = False`` are reported.
+
+α is never above 1 and never a held previous value.
+
+Human speed: each pair uses ``max(v_human, speed of that human part towards the robot)`` when the
+state carries measured velocities: the configured ISO speed is the floor, a faster measured approach
+raises it, a receding person never relaxes it (safety.md §2.4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellctl.kinematics import CapsuleState, RobotModel
+from cellctl.safety.geometry import HumanSide, pair_core
+from cellctl.safety.human import HumanRules, HumanState, check_human
+from cellctl.safety.lp import ZERO_ROW_TOL, PiqpLp, closed_form_rows
+from cellctl.safety.ssm import INSIDE, SsmParams, speed_bound
+
+LIMITED_BY = ("none", "ssm", "velocity", "acceleration", "human_invalid", "protective_stop", "solver_error")
+TANGENTIAL_TOL_M_S = 1e-9  # J_ri·d above −this counts as approaching or tangential
+_COINCIDENT_M = 1e-12
+
+# w × p as (w ⊗ p).reshape(9) @ _LEVI_CIVITA: one product instead of np.cross (slow at this size).
+_LEVI_CIVITA = np.zeros((9, 3))
+for _i, _j, _k, _sign in ((0, 1, 2, 1), (1, 2, 0, 1), (2, 0, 1, 1), (0, 2, 1, -1), (2, 1, 0, -1), (1, 0, 2, -1)):
+    _LEVI_CIVITA[3 * _j + _k, _i] = _sign
+
+
+@dataclass(frozen=True)
+class ScalingResult:
+    """One evaluation of the safety layer.
+
+    ``alpha``: the path-speed factor to command. ``limited_by``: one of :data:`LIMITED_BY`.
+    ``feasible``: α is the optimum of the LP with all its rows. ``accel_overridden``: α asks for a
+    joint-velocity change larger than the acceleration limits allow in one period (the SSM rows won,
+    or a stop) — the loop must brake at no less than ``a_brake``. ``protective_stop``: the latch is
+    set. ``min_separation_m``: smallest pair separation (inf with no human parts, NaN on error).
+    ``v_approach_m_s`` / ``v_lim_m_s``: approach speed at α and bound of the reported pair
+    ``robot_part`` / ``human_part`` — the binding or stop-triggering pair, else the pair with the
+    least slack ``v_lim − α·J_ri·d``. ``reason``: one human-readable line.
+    """
+
+    alpha: float
+    limited_by: str
+    feasible: bool
+    accel_overridden: bool
+    protective_stop: bool
+    min_separation_m: float
+    v_approach_m_s: float
+    v_lim_m_s: float
+    robot_part: str
+    human_part: str
+    reason: str
+
+
+class _Pairs:
+    """Per-evaluation arrays of the R × H pairs (internal)."""
+
+    __slots__ = ("sep", "gap", "lam", "normal", "approach", "v_lim", "human")
+
+    def __init__(self, sep, gap, lam, normal, approach, v_lim, human) -> None:
+        self.sep, self.gap, self.lam, self.normal = sep, gap, lam, normal
+        self.approach, self.v_lim, self.human = approach, v_lim, human
+
+
+class SafetyScaler:
+    """The safety layer of one control loop (or one predictor): stateful only in the stop latch.
+
+    Not thread-safe (it owns a kinematics work buffer); create one per thread or process.
+    """
+
+    def __init__(self, model: RobotModel, params: SsmParams, rules: HumanRules, solver: str = "closed_form") -> None:
+        if solver not in ("closed_form", "piqp"):
+            raise ValueError(f"ssm.solver: unknown solver {solver!r} (closed_form or piqp)")
+        self.model = model
+        self.params = params
+        self.rules = rules
+        self.solver = solver
+        self._kin = model.workspace()
+        self._piqp = PiqpLp() if solver == "piqp" else None
+        self._robot_names = model.capsule_names
+        lim = model.limits
+        dt = params.t_ctrl_s
+        qd_max = np.asarray(lim.qd_max_rad_s, dtype=float)
+        qdd_dt = np.asarray(lim.qdd_max_rad_s2, dtype=float) * dt
+        self._qdd_dt = qdd_dt
+        # Joint rows as gathers of d and q̇: a = d[idx]·a_scale, b = b_const + q̇[idx]·b_scale.
+        self._idx = np.tile(np.arange(6), 4)
+        self._a_scale = np.repeat([1.0, -1.0, 1.0 / dt, -1.0 / dt], 6)
+        self._b_const = np.concatenate((qd_max, qd_max, qdd_dt / dt, qdd_dt / dt))
+        self._b_scale = np.repeat([0.0, 0.0, 1.0 / dt, -1.0 / dt], 6)
+        # Bound constants: v_lim = (2a·sep − k1) / (sqrt(k0 + 2a·sep) + a·t + v_h).
+        p = params
+        at = p.a_brake_m_s2 * p.t_react_s
+        self._two_a = 2.0 * p.a_brake_m_s2
+        self._k0 = p.v_human_m_s**2 + at * at - self._two_a * p.margin_m
+        self._k1 = self._two_a * (p.margin_m + p.v_human_m_s * p.t_react_s)
+        self._den0 = at + p.v_human_m_s
+        # Capsules are rigid: 1/|b − a|² is a constant of the model.
+        lengths_sq = np.array([float(np.dot(c.b_local_m - c.a_local_m, c.b_local_m - c.a_local_m))
+                               for c in model.capsules])
+        self._inv_len_sq = np.where(lengths_sq > 0.0, 1.0 / np.maximum(lengths_sq, 1e-300), 0.0)
+        self._latched = False
+        self._human_obj: HumanState | None = None
+        self._human_side: tuple | None = None
+        self._fresh_caps: CapsuleState | None = None
+
+    @classmethod
+    def from_config(cls, model: RobotModel, config) -> SafetyScaler:
+        """From a :class:`cellctl.config.CellConfig` (its ``ssm`` and ``human`` sections)."""
+        return cls(model, SsmParams.from_config(config.ssm), HumanRules.from_config(config.human), config.ssm.solver)
+
+    @property
+    def latched(self) -> bool:
+        """Whether the protective stop is latched."""
+        return self._latched
+
+    def reset(self) -> None:
+        """Clear the protective-stop latch (the next call re-checks every pair before moving)."""
+        self._latched = False
+
+    # ---------------------------------------------------------------------------------- public
+    def scale(self, q_rad, qd_rad_s, qd_path_rad_s, human: HumanState | None, now_s: float) -> ScalingResult:
+        """α at configuration ``q_rad`` with measured ``qd_rad_s`` and path velocity ``qd_path_rad_s``
+        (``q'(s)·ṡ_nom``, the joint velocity at α = 1), for the human state at time ``now_s``."""
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (6,) or not math.isfinite(q.sum()):
+            return self._error(f"non-finite or malformed joint position (shape {q.shape})")
+        caps = self._kin.capsule_state(q)
+        self._fresh_caps = caps  # computed here from a finite q: no need to re-check it
+        try:
+            return self.scale_capsules(caps, qd_rad_s, qd_path_rad_s, human, now_s)
+        finally:
+            self._fresh_caps = None
+
+    def scale_capsules(
+        self, caps: CapsuleState, qd_rad_s, qd_path_rad_s, human: HumanState | None, now_s: float
+    ) -> ScalingResult:
+        """As :meth:`scale`, with the robot capsules already computed (e.g. tabulated along a path)."""
+        qd = np.asarray(qd_rad_s, dtype=float)
+        d = np.asarray(qd_path_rad_s, dtype=float)
+        if qd.shape != (6,) or d.shape != (6,):
+            return self._error(f"bad shapes: qd {qd.shape}, qd_path {d.shape} (expected (6,))")
+        if not math.isfinite(qd @ qd + d @ d):
+            return self._error("non-finite joint velocity")
+        if caps is not self._fresh_caps and not _finite_caps(caps):
+            return self._error("non-finite capsule state")
+        if not math.isfinite(now_s):
+            return self._error(f"non-finite time {now_s}")
+        invalid = check_human(human, now_s, self.rules)
+        if invalid is not None:
+            return self._stop_result("human_invalid", qd, d, None, -1, f"human invalid: {invalid}")
+        if human.n_parts == 0:
+            return self._solve(qd, d, None)
+        pairs = self._pairs(caps, d, human)
+        if math.isnan(pairs.approach.ravel() @ pairs.approach.ravel() + pairs.sep.ravel() @ pairs.sep.ravel()) or (
+            np.isnan(pairs.v_lim).any()
+        ):
+            return self._error("NaN in the pair geometry or bounds")
+        return self._decide(qd, d, pairs)
+
+    # ---------------------------------------------------------------------------------- rows
+    def _side(self, human: HumanState, radius_robot: np.ndarray) -> tuple:
+        """Human half of the geometry and the radius sums, cached per (immutable) human state."""
+        cached = self._human_side
+        if human is self._human_obj and cached is not None and cached[1] is radius_robot:
+            return cached
+        side = HumanSide(human.a_m, human.b_m, human.radius_m)
+        cached = (side, radius_robot, radius_robot[:, None] + side.radius_m[None, :])
+        self._human_obj, self._human_side = human, cached
+        return cached
+
+    def _pairs(self, caps: CapsuleState, d: np.ndarray, human: HumanState) -> _Pairs:
+        side, _, radius_sum = self._side(human, caps.radius_m)
+        inv_len_sq = self._inv_len_sq if caps.a_m.shape[0] == self._inv_len_sq.shape[0] else None
+        lam, _mu, _c_r, _c_h, diff, dist = pair_core(caps.a_m, caps.b_m, side, inv_len_sq)
+        gap = dist - radius_sum
+        sep = np.maximum(gap, 0.0)
+        normal = diff * (1.0 / np.maximum(dist, _COINCIDENT_M))[:, :, None]
+        approach = self._approach_rows(caps, d, lam, normal)
+        return _Pairs(sep, gap, lam, normal, approach, self._bounds(sep, normal, human), human)
+
+    @staticmethod
+    def _approach_rows(caps: CapsuleState, d: np.ndarray, lam: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """``J_ri·d`` per pair: speed of the closest robot point along the normal, per unit α.
+
+        Rigid-link interpolation (safety.md §5.3): the velocity of ``p = a + λ(b − a)`` is exactly
+        ``v_a + λ(v_b − v_a)``, with ``v(p) = jv·d + (jw·d) × p`` at the two end points. It equals
+        ``CapsuleState.directional_jacobian(i, p, n) @ d`` (checked in the tests).
+        """
+        v_o = caps.jv @ d  # (R, 3): velocity of the body point at the world origin
+        w = caps.jw @ d  # (R, 3): angular velocity
+        ends = np.concatenate((caps.a_m, caps.b_m)).reshape(2, -1, 3)
+        v_ends = v_o + ((w[:, :, None] * ends[:, :, None, :]).reshape(-1, 9) @ _LEVI_CIVITA).reshape(ends.shape)
+        proj = normal @ v_ends.transpose(1, 2, 0)  # (R, H, 2): n·v_a, n·v_b
+        p_a = proj[:, :, 0]
+        return p_a + lam * (proj[:, :, 1] - p_a)
+
+    def _bounds(self, sep: np.ndarray, normal: np.ndarray, human: HumanState) -> np.ndarray:
+        p = self.params
+        if human.velocity_m_s is not None:
+            towards = -(normal @ human.velocity_m_s.T).diagonal(axis1=1, axis2=2)  # (R, H)
+            v_h = np.maximum(p.v_human_m_s, towards)
+            return speed_bound(sep - p.margin_m, v_h, p.a_brake_m_s2, p.t_react_s)
+        if self._den0 <= 0.0:  # t_react = v_human = 0: the general form handles 0/0
+            return speed_bound(sep - p.margin_m, p.v_human_m_s, p.a_brake_m_s2, p.t_react_s)
+        two_a_sep = self._two_a * sep
+        radicand = self._k0 + two_a_sep
+        if self._k0 >= 0.0:  # sep ≥ 0, so the radicand is never negative
+            return (two_a_sep - self._k1) / (np.sqrt(radicand) + self._den0)
+        bound = (two_a_sep - self._k1) / (np.sqrt(np.maximum(radicand, 0.0)) + self._den0)
+        return np.where(radicand >= 0.0, bound, INSIDE)
+
+    # ---------------------------------------------------------------------------------- policy
+    def _decide(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs) -> ScalingResult:
+        v_lim = pairs.v_lim
+        v_min = float(v_lim.flat[v_lim.argmin()])
+        if v_min < 0.0 or self.params.min_protective_distance_m <= 0.0:
+            inside = v_lim == INSIDE
+            trigger = (pairs.gap <= _COINCIDENT_M) | inside | ((v_lim < 0.0) & (pairs.approach >= -TANGENTIAL_TOL_M_S))
+            if trigger.any():
+                self._latched = True
+                idx = int(np.where(trigger, pairs.sep, np.inf).argmin())
+                kind = "contact" if pairs.gap.flat[idx] <= _COINCIDENT_M else "inside" if inside.flat[idx] else \
+                    "negative bound"
+                return self._stop_result("protective_stop", qd, d, pairs, idx, f"protective stop: {kind}")
+        if self._latched:
+            if v_min >= self.params.resume_margin_m_s:
+                self._latched = False
+            else:
+                idx = int(v_lim.argmin())
+                reason = f"protective stop latched until v_lim >= {self.params.resume_margin_m_s:.3f} m/s"
+                return self._stop_result("protective_stop", qd, d, pairs, idx, reason)
+        return self._solve(qd, d, pairs)
+
+    def _solve(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs | None) -> ScalingResult:
+        a_joint = d[self._idx] * self._a_scale
+        b_joint = self._b_const + qd[self._idx] * self._b_scale
+        if pairs is None:
+            n_ssm, a_k, b_k = 0, a_joint, b_joint
+        else:
+            n_ssm = pairs.approach.size
+            a_k = np.concatenate((pairs.approach.ravel(), a_joint))
+            b_k = np.concatenate((pairs.v_lim.ravel(), b_joint))
+        if self._piqp is None:
+            alpha, row, feasible = closed_form_rows(a_k, b_k)
+        else:
+            alpha, row, feasible = self._piqp(a_k, b_k)
+        if feasible:
+            kind = _row_kind(row, n_ssm)
+            return self._make(alpha, kind, True, False, pairs, row if kind == "ssm" else -1, _REASONS[kind])
+        # Infeasible: the SSM (and velocity) rows win over the acceleration rows.
+        n_hard = n_ssm + 12
+        alpha, row, hard_ok = closed_form_rows(a_k[:n_hard], b_k[:n_hard])
+        kind = _row_kind(row, n_ssm)
+        reason = "infeasible: acceleration rows dropped, SSM wins" + ("" if hard_ok else " (SSM rows conflict)")
+        return self._make(alpha, "ssm" if kind == "none" else kind, False, True, pairs,
+                          row if kind == "ssm" else -1, reason)
+
+    # ---------------------------------------------------------------------------------- results
+    def _stop_result(self, kind: str, qd, d, pairs: _Pairs | None, pair: int, reason: str) -> ScalingResult:
+        overridden = bool((np.abs(qd) > self._qdd_dt).any())  # α = 0 asks for q̇ → 0 in one period
+        return self._make(0.0, kind, False, overridden, pairs, pair, reason)
+
+    def _make(self, alpha, kind, feasible, overridden, pairs: _Pairs | None, pair: int, reason: str) -> ScalingResult:
+        alpha = min(max(float(alpha), 0.0), 1.0)
+        if pairs is None:
+            return ScalingResult(alpha, kind, feasible, overridden, self._latched, math.inf, 0.0, math.inf, "", "",
+                                 reason)
+        v_lim = pairs.v_lim
+        if pair < 0:
+            pair = int((v_lim - alpha * pairs.approach).argmin())
+        r, h = divmod(pair, v_lim.shape[1])
+        sep = pairs.sep
+        return ScalingResult(alpha, kind, feasible, overridden, self._latched, float(sep.flat[sep.argmin()]),
+                             alpha * float(pairs.approach.flat[pair]), float(v_lim.flat[pair]),
+                             self._robot_names[r], pairs.human.part_name(h), reason)
+
+    def _error(self, reason: str) -> ScalingResult:
+        return ScalingResult(0.0, "solver_error", False, True, self._latched, math.nan, 0.0, INSIDE, "", "",
+                             f"solver error: {reason}")
+
+
+def _finite_caps(caps: CapsuleState) -> bool:
+    return bool(np.isfinite(caps.a_m).all() and np.isfinite(caps.b_m).all() and np.isfinite(caps.jv).all()
+                and np.isfinite(caps.jw).all() and np.isfinite(caps.radius_m).all())
+
+
+_REASONS = {
+    "none": "full speed",
+    "ssm": "limited by the SSM bound",
+    "velocity": "limited by a joint velocity limit",
+    "acceleration": "limited by a joint acceleration limit",
+}
+
+
+def _row_kind(row: int, n_ssm: int) -> str:
+    if row < 0:
+        return "none"
+    if row < n_ssm:
+        return "ssm"
+    return "velocity" if row < n_ssm + 12 else "acceleration"
+
+
+__all__ = ["LIMITED_BY", "ZERO_ROW_TOL", "SafetyScaler", "ScalingResult"]

@@ -1,0 +1,1 @@
+"""Test doubles and helpers for cellctl (the ``double`` backend)."""

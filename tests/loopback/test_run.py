@@ -1,0 +1,232 @@
+"""``cellctl run`` and ``cellctl demo`` as a user runs them: real processes, loopback sockets.
+
+Each test starts ``python -m cellctl ...`` in its own session (like a terminal job), reads its
+output, and checks the supervisor's promises: the robot is stopped first whenever something
+ends, a dead part is reported with exit status 1, Ctrl-C exits 0. Timeouts are generous (the
+machine is shared); nothing here asserts speed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from cellctl.run import SWEEP_A_RAD
+
+TOKEN = "test-token-0123456789abcdef"
+STARTUP_S = 90.0
+
+
+class CellRun:
+    """A ``cellctl`` subprocess whose output is collected line by line."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+        full_env = dict(os.environ, CELLCTL_TOKENS=f"{TOKEN}=viewer,operator", PYTHONUNBUFFERED="1")
+        full_env.update(env or {})
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "cellctl", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=full_env,
+            start_new_session=True,  # its own process group, like a terminal job
+        )
+        self.lines: list[str] = []
+        self._new_line = threading.Condition()
+        threading.Thread(target=self._collect, daemon=True).start()
+
+    def _collect(self) -> None:
+        for line in self.proc.stdout:
+            with self._new_line:
+                self.lines.append(line.rstrip("\n"))
+                self._new_line.notify_all()
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for(self, pattern: str, timeout_s: float = STARTUP_S) -> re.Match:
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._new_line:
+            while True:
+                for line in self.lines[seen:]:
+                    match = regex.search(line)
+                    if match:
+                        return match
+                seen = len(self.lines)
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and seen == len(self.lines)):
+                    raise AssertionError(f"no line matching {pattern!r}; output so far:\n{self.output}")
+                self._new_line.wait(min(left, 0.2))
+
+    def wait(self, timeout_s: float = 60.0) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"cellctl did not exit within {timeout_s} s; output:\n{self.output}") from None
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+    def web_url(self) -> str:
+        return self.wait_for(r"web API listening on (http://\S+)").group(1)
+
+    def pids(self) -> tuple[int, int]:
+        loop_pid = int(self.wait_for(r"control loop ready \(pid (\d+)\)").group(1))
+        web_pid = int(self.wait_for(r"web API listening on .* pid (\d+)").group(1))
+        return loop_pid, web_pid
+
+
+@pytest.fixture
+def runs():
+    started: list[CellRun] = []
+
+    def start(*args: str, **kwargs) -> CellRun:
+        run = CellRun(*args, **kwargs)
+        started.append(run)
+        return run
+
+    yield start
+    for run in started:
+        run.kill()
+
+
+SIM_ARGS = ("run", "--backend", "sim", "--cycle", "--port", "0", "--status-interval", "0.2")
+
+
+def test_run_sim_smoke_status_api_and_trace(runs, tmp_path):
+    trace = tmp_path / "run.npz"
+    run = runs(*SIM_ARGS, "--duration", "3", "--trace", str(trace))
+    url = run.web_url()
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
+    body = httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()
+    cell = body["cell"]
+    assert {"robot", "safety", "loop"} <= set(cell)
+    assert cell["loop"]["state"] in ("idle", "moving") and cell["robot"]["backend"] == "sim"
+    assert cell["safety"]["human"]["source"] == "sim"
+    run.wait_for(r"\]\s+moving\s")
+    assert run.wait() == 0, run.output
+    assert "robot stopped" in run.output and "--duration 3 s elapsed" in run.output
+    from cellctl.trace import load_trace
+
+    arrays, meta = load_trace(trace)
+    assert len(arrays["q"]) > 500 and meta["ticks"] == len(arrays["q"])
+    assert np.abs(arrays["qd_cmd"][-1]).max() == 0.0  # the last command was a stop
+    assert np.abs(arrays["alpha"]).max() > 0.5  # it moved
+
+
+def test_ctrl_c_stops_the_robot_and_exits_0(runs):
+    run = runs(*SIM_ARGS)
+    run.wait_for(r"\]\s+moving\s")
+    os.killpg(run.proc.pid, signal.SIGINT)  # what a terminal sends to the whole job
+    assert run.wait() == 0, run.output
+    assert "SIGINT received" in run.output
+    assert re.search(r"robot stopped \(state idle, max \|qd\| 0\.00\d\d rad/s\)", run.output), run.output
+
+
+def test_sigterm_stops_the_robot_and_exits_0(runs):
+    run = runs(*SIM_ARGS)
+    run.wait_for(r"\]\s+moving\s")
+    run.proc.send_signal(signal.SIGTERM)
+    assert run.wait() == 0, run.output
+    assert "SIGTERM received" in run.output and "robot stopped" in run.output
+
+
+def test_killed_web_process_stops_the_robot_and_ends_the_run(runs):
+    run = runs(*SIM_ARGS)
+    _loop_pid, web_pid = run.pids()
+    run.wait_for(r"\]\s+moving\s")
+    os.kill(web_pid, signal.SIGKILL)
+    assert run.wait() == 1, run.output
+    out = run.output
+    assert re.search(r"FAULT: the web process died \(exit code -9, killed by SIGKILL\)", out), out
+    assert out.index("FAULT: the web process died") < out.index("robot stopped") < out.index("cell shut down")
+    assert "cell shut down because the web process died" in out
+
+
+def test_port_taken_fails_before_the_robot_starts(runs):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        run = runs("run", "--backend", "sim", "--port", str(taken.getsockname()[1]))
+        assert run.wait() == 2, run.output
+    assert "cannot listen on 127.0.0.1" in run.output
+    assert "control loop ready" not in run.output
+
+
+def test_bad_arguments_are_reported(runs):
+    run = runs("run", "--backend", "kuka")
+    assert run.wait() == 2
+    assert "unknown backend 'kuka'; known backends: double, sim, ur" in run.output
+    run = runs("run", "--backend", "sim", "--robot", "10.0.0.1")
+    assert run.wait() == 2 and "--robot needs --backend ur" in run.output
+
+
+def test_killed_loop_process_the_watchdog_stops_the_simulated_arm(runs, tmp_path):
+    from sim_backend.server import SimServer
+
+    with SimServer(rtde_port=0, dashboard_port=0, script_ports=(0, 0, 0), q0_rad=np.array(SWEEP_A_RAD)) as sim:
+        ports = sim.ports
+        config = tmp_path / "cell.toml"
+        config.write_text(
+            f"[robot]\nhost = '127.0.0.1'\nrtde_port = {ports.rtde}\ndashboard_port = {ports.dashboard}\n"
+            f"script_port = {ports.secondary}\n"
+        )
+        run = runs("run", "--backend", "ur", "--config", str(config), "--human", "sim", "--cycle", "--port", "0",
+                   "--status-interval", "0.2")  # fmt: skip
+        loop_pid, _web = run.pids()
+        run.wait_for(r"\]\s+moving\s")
+        deadline = time.monotonic() + 30.0
+        while np.abs(sim.snapshot()["qd_rad_s"]).max() < 0.05:  # the arm is really moving
+            assert time.monotonic() < deadline, "the simulated arm never moved"
+            time.sleep(0.01)
+        os.kill(loop_pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        while np.abs(sim.snapshot()["qd_rad_s"]).max() > 0.0:
+            assert time.monotonic() - killed_at < 10.0, "the simulated arm did not stop after the loop died"
+            time.sleep(0.005)
+        events = " ".join(f"{e.kind} {e.text}" for e in sim.snapshot()["events"]).lower()
+        assert "watchdog" in events
+        assert run.wait() == 1, run.output
+    out = run.output
+    assert "FAULT: the control loop process died" in out and "killed by SIGKILL" in out
+    assert "RTDE watchdog stops the arm" in out
+    assert "cell shut down because the control loop died" in out
+
+
+def test_demo_runs_the_simulated_cell_end_to_end(runs, tmp_path):
+    trace = tmp_path / "demo.npz"
+    run = runs("demo", "--duration", "4", "--port", "0", "--status-interval", "0.5", "--trace", str(trace),
+               env={"CELLCTL_TOKENS": ""})  # fmt: skip
+    token = run.wait_for(r"web API token for this demo \(viewer, operator\): (\S+)").group(1)
+    url = run.web_url()
+    body = httpx.get(f"{url}/v1/status", headers={"Authorization": f"Bearer {token}"}, timeout=10).json()
+    assert body["cell"]["robot"]["backend"] == "ur" and body["cell"]["safety"]["human"]["source"] == "udp"
+    run.wait_for(r"\]\s+moving\s.* human ok")  # the operator's datagrams arrive and validate
+    assert run.wait() == 0, run.output
+    assert "simulated UR10e" in run.output and "publishing to udp://127.0.0.1:" in run.output
+    assert Path(trace).exists()
+    from cellctl.trace import load_trace
+
+    arrays, _meta = load_trace(trace)
+    valid = arrays["human_valid"].astype(bool)
+    assert valid.mean() > 0.5 and np.isfinite(arrays["human_points"][valid]).all()
+    assert math.isfinite(float(np.nanmax(arrays["alpha"])))
