@@ -165,9 +165,8 @@ def run_cell_phases(args: argparse.Namespace, config: CellConfig) -> dict[str, A
                 p.join(10.0)
             recorder.stop()
             results["idle"], results["loaded"] = recorder.figures("idle"), recorder.figures("loaded")
-            results["http"] = {"requests": len(latencies), "errors": errors,
-                               "p50_ms": float(np.percentile(latencies, 50) * 1e3) if latencies else math.nan,
-                               "p99_ms": float(np.percentile(latencies, 99) * 1e3) if latencies else math.nan}  # fmt: skip
+            p50, p99 = np.percentile(latencies, [50, 99]) * 1e3 if latencies else (math.nan, math.nan)
+            results["http"] = {"requests": len(latencies), "errors": errors, "p50_ms": p50, "p99_ms": p99}
             results["telemetry_rows_lost"] = recorder.lost
         except Exception as exc:  # reported in the table
             results["error"] = f"{type(exc).__name__}: {exc}"
@@ -201,8 +200,9 @@ def inprocess_speed(config: CellConfig, virtual_s: float) -> dict[str, float]:
 
     backend = InProcessBackend.from_config(config, q0_rad=np.array(SWEEP_A_RAD))
     model = model_from_config(config)
-    loop = ControlLoop(config, backend, SafetyScaler.from_config(model, config), human_source=OperatorSource(demo_scene()),
-                       limits=model.limits, clock="robot")  # fmt: skip
+    scaler = SafetyScaler.from_config(model, config)
+    loop = ControlLoop(config, backend, scaler, human_source=OperatorSource(demo_scene()), limits=model.limits,
+                       clock="robot")  # fmt: skip
     legs = iter(int(i) % 2 for i in range(1, 10**6))
 
     def next_leg(lp: ControlLoop) -> bool:
@@ -269,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     speed = inprocess_speed(config, args.virtual)
     print(f"in-process simulator, {speed['virtual_s']:g} s of virtual time: simulator alone "
           f"{speed['sim_alone_x']:.0f}× real time; the whole loop on it (safety, tracking, operator) "
-          f"{speed['full_loop_x']:.1f}× ({speed['loop_tick_us']:.0f} µs per tick, {speed['trajectories']} trajectories)")
+          f"{speed['full_loop_x']:.1f}× ({speed['loop_tick_us']:.0f} µs per tick, "
+          f"{speed['trajectories']} trajectories)")
     return 0
 
 

@@ -211,7 +211,7 @@ class GesturesConfig:
     visibility_threshold: float = _f(0.5, "pose landmarks below this visibility are not used for rays", lo=0.0, hi=1.0)
     landmark_noise_m: float = _f(0.01, "1-sigma landmark position noise, for the pointing uncertainty", lo=0.0, hi=0.5)
     pointing_bias_rad: float = _f(0.05, "1-sigma aiming error of a pointing person (uncertainty floor)", lo=0.0, hi=1.0)
-    pointing_filter_frames: int = _f(5, "median filter length of the pointing ray, frames", lo=1, hi=120)
+    pointing_filter_frames: int = _f(9, "median filter length of the pointing ray, frames", lo=1, hi=120)
     area_hysteresis_m: float = _f(0.05, "a new area must be this much nearer before the target switches", lo=0.0, hi=1.0)
 
 

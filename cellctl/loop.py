@@ -267,6 +267,9 @@ class ControlLoop:
                 alpha, limited = self.alpha, "recheck"
         if cmd is not None:  # 6. path tracking
             self.tracker.advance(cmd.s_dot_nom, alpha, dt)
+            self._correction_norm = alpha * float(np.abs(cmd.correction_rad_s).max())
+        else:
+            self._correction_norm = math.nan
         qd_cmd = alpha * d
         if not np.isfinite(qd_cmd).all():
             raise FloatingPointError(f"non-finite joint velocity command {qd_cmd.tolist()}")
@@ -542,6 +545,9 @@ class ControlLoop:
         self._sl = tw.layout.slices
         self._kmax = tw.layout.kmax
         self._codes = {name: tw.code(name) for name in ("", "start", "human_data", "recheck", "invalid_alpha")}
+        self._n_scalars = len(tw.layout.index)
+        self._human_count = math.nan
+        self._correction_norm = math.nan
 
     def _code(self, text: Any) -> int:
         if not text:
@@ -553,64 +559,36 @@ class ControlLoop:
         return code
 
     def _push_telemetry(self, state, q, qd, t_read, t_sent, now, dt, alpha_safe, res, human, valid) -> None:
-        row, ix, sl = self.telemetry.row, self._ix, self._sl
+        row, sl = self.telemetry.row, self._sl
         period = t_read - self._prev_read if self._prev_read is not None else math.nan
         self._prev_read = t_read
         compute = t_sent - t_read
-        if compute > self._period:
-            self.counters["overruns"] += 1
-        self.counters["missed_cycles"] += state.skipped_packages
-        tracker = self.tracker
-        row[ix["tick"]] = self.ticks
-        row[ix["t_wall"]] = t_sent
-        row[ix["t_read"]] = t_read
-        row[ix["t_robot"]] = state.t_robot_s
-        row[ix["t_loop"]] = now
-        row[ix["period_s"]] = period
-        row[ix["compute_s"]] = compute
-        row[ix["dt_s"]] = dt
-        row[ix["state"]] = self.sm.state
-        row[ix["alpha"]] = self.alpha
-        row[ix["alpha_safety"]] = alpha_safe
-        row[ix["limited_by"]] = self._code(self.limited_by)
-        row[ix["feasible"]] = bool(res.feasible)
-        row[ix["accel_overridden"]] = bool(res.accel_overridden)
-        row[ix["ssm_protective_stop"]] = bool(res.protective_stop)
-        row[ix["min_separation_m"]] = _num(res.min_separation_m)
-        row[ix["v_approach_m_s"]] = _num(res.v_approach_m_s)
-        row[ix["v_lim_m_s"]] = _num(res.v_lim_m_s)
-        row[ix["robot_part"]] = self._code(res.robot_part)
-        row[ix["human_part"]] = self._code(res.human_part)
-        row[ix["s"]] = tracker.s if tracker else math.nan
-        row[ix["s_end"]] = tracker.s_end if tracker else math.nan
-        row[ix["trajectory_id"]] = tracker.trajectory_id if tracker else math.nan
-        row[ix["accel_cmd_rad_s2"]] = self.accel_cmd
-        row[ix["human_valid"]] = valid
-        row[ix["human_reason"]] = self._code(_reason_code(self.human_reason))
-        row[ix["can_move"]] = state.can_move
-        row[ix["robot_protective_stop"]] = state.protective_stop
-        row[ix["robot_emergency_stop"]] = state.emergency_stop
-        row[ix["robot_mode"]] = state.robot_mode
-        row[ix["safety_status"]] = state.safety_status
-        row[ix["program_running"]] = state.program_running
-        row[ix["speed_scaling"]] = state.speed_scaling
-        row[ix["skipped_packages"]] = state.skipped_packages
-        row[ix["gate_active"]] = self._gate_since is not None
         c = self.counters
-        row[ix["overruns"]] = c["overruns"]
-        row[ix["missed_cycles"]] = c["missed_cycles"]
-        row[ix["mailbox_dropped"]] = self.mailbox.dropped if self.mailbox is not None else 0
-        row[ix["commands"]] = c["commands"]
-        row[ix["commands_rejected"]] = c["rejected"]
-        row[ix["human_updates"]] = getattr(self.human_source, "updates", math.nan)
-        row[ix["warnings"]] = c["warnings"]
-        row[ix["transitions"]] = self.sm.transitions
-        warning = self.last_warning
-        if warning is not None:
-            row[ix["last_warning_trajectory_id"]] = warning.trajectory_id
-            row[ix["last_warning_seconds_lost"]] = warning.seconds_lost
-            row[ix["last_warning_min_alpha"]] = warning.min_alpha
-            row[ix["last_warning_slowdown_in_s"]] = warning.slowdown_in_s
+        if compute > self._period:
+            c["overruns"] += 1
+        c["missed_cycles"] += state.skipped_packages
+        tracker, warning, nan = self.tracker, self.last_warning, math.nan
+        stamp = _num(getattr(human, "stamp_s", None))
+        # One assignment of all scalar columns, in telemetry.SCALAR_COLUMNS order.
+        row[: self._n_scalars] = (
+            self.ticks, t_sent, t_read, state.t_robot_s, now, period, compute, dt,
+            int(self.sm.state), self.alpha, alpha_safe, self._code(self.limited_by),
+            bool(res.feasible), bool(res.accel_overridden), bool(res.protective_stop),
+            _num(res.min_separation_m), _num(res.v_approach_m_s), _num(res.v_lim_m_s),
+            self._code(res.robot_part), self._code(res.human_part),
+            tracker.s if tracker else nan, tracker.s_end if tracker else nan,
+            tracker.trajectory_id if tracker else nan,
+            self.accel_cmd, self._correction_norm,
+            valid, stamp, now - stamp, self._human_count, self._code(_reason_code(self.human_reason)),
+            state.can_move, state.protective_stop, state.emergency_stop, state.robot_mode, state.safety_status,
+            state.program_running, state.speed_scaling, state.skipped_packages,
+            self._gate_since is not None,
+            c["overruns"], c["missed_cycles"], self.mailbox.dropped if self.mailbox is not None else 0,
+            c["commands"], c["rejected"], getattr(self.human_source, "updates", nan), c["warnings"],
+            warning.trajectory_id if warning else nan, warning.seconds_lost if warning else nan,
+            warning.min_alpha if warning else nan, warning.slowdown_in_s if warning else nan,
+            self.sm.transitions,
+        )  # fmt: skip
         row[sl["q"]] = q
         row[sl["qd"]] = qd
         row[sl["qd_cmd"]] = self.qd_cmd
@@ -618,7 +596,6 @@ class ControlLoop:
         row[sl["tcp_pose"]] = math.nan if tcp is None else tcp
         if human is not self._last_human_obj:
             self._write_human(human)
-        self._write_human_age(human, now)
         self.telemetry.push()
 
     def _write_human(self, human) -> None:
@@ -628,13 +605,14 @@ class ControlLoop:
         row[sl["human_b"]] = math.nan
         row[sl["human_r"]] = math.nan
         row[sl["human_v"]] = math.nan
+        self._human_count = math.nan
         try:
             a, b, r = np.asarray(human.a_m), np.asarray(human.b_m), np.asarray(human.radius_m)
             k = min(a.shape[0], kmax)
             if a.shape != (a.shape[0], 3) or b.shape != a.shape or r.shape != (a.shape[0],):
                 raise ValueError
         except (AttributeError, ValueError, IndexError):
-            self.telemetry.row[self._ix["human_count"]] = math.nan
+            self._human_count = math.nan
             return
         if a.shape[0] > kmax:
             self.counters["human_parts_truncated"] += 1
@@ -646,13 +624,7 @@ class ControlLoop:
         if v is not None and np.shape(v) == a.shape:
             start_v = sl["human_v"].start
             row[start_v : start_v + 3 * k] = np.asarray(v)[:k].ravel()
-        row[self._ix["human_count"]] = a.shape[0]
-
-    def _write_human_age(self, human, now: float) -> None:
-        row, ix = self.telemetry.row, self._ix
-        stamp = getattr(human, "stamp_s", math.nan) if human is not None else math.nan
-        row[ix["human_stamp_s"]] = stamp
-        row[ix["human_age_s"]] = now - stamp
+        self._human_count = a.shape[0]
 
 
 def _num(value: Any) -> float:
@@ -804,7 +776,15 @@ def loop_process_main(spec: LoopSpec) -> None:
         heavy = [m for m in HEAVY_MODULES if m in sys.modules]
         emit("ready", f"loop ticking on backend {spec.backend!r}", pid=os.getpid(), heavy_modules=heavy,
              realtime=writer.realtime(), clock=loop.clock)
-        loop.run()
+        parent = os.getppid()
+
+        def orphaned(lp: ControlLoop) -> bool:  # the supervisor died: stop the robot and exit
+            if lp.ticks % 50 or os.getppid() == parent:
+                return False
+            log.error("the supervising process (pid %d) is gone; stopping the robot and exiting", parent)
+            return True
+
+        loop.run(until=orphaned)
         backend.stop()
     except BaseException as exc:  # the tick already sent a stop; make sure once more
         code = 2 if writer.status == STATUS_STARTING else 3

@@ -208,6 +208,10 @@ class Cell:
         if opts.trace_path:
             self._start_trace()
         self.say(f"{opts.program}: backend {opts.backend} ({opts.robot_label}), human data from {self._human_text()}")
+        host = str(opts.backend_options.get("host", ""))
+        if opts.backend == "ur" and opts.human_source == "sim" and not _is_loopback(host):
+            self.say(f"WARNING: the robot at {host} is slowed for a SIMULATED person only; people in the real cell "
+                     "are not tracked (set human.source = 'udp' and connect the tracker)")  # fmt: skip
         self.web.spawn()  # it imports the web stack while the loop connects to the robot
         self.loop.start()
         self.say(f"control loop ready (pid {self.loop.pid}){self._realtime_text()}")
@@ -331,7 +335,8 @@ class Cell:
         self.say(f"FAULT: the control loop process died ({why})")
         if self.options.backend == "ur":
             period_ms = 1000.0 / self.config.robot.watchdog_min_frequency_hz
-            self.say(f"the robot-side RTDE watchdog stops the arm within {period_ms:.0f} ms of the last command")
+            self.say(f"the robot-side RTDE watchdog stops the control program {period_ms:.0f} ms after the last "
+                     "command and the arm brakes to rest")  # fmt: skip
             self.say(self._dashboard_stop())
         elif self.options.backend == "sim":
             self.say("the in-process simulated arm ran inside the loop process and stopped with it")
@@ -593,6 +598,16 @@ class StatusFormatter:
             f"compute p50 {t.get('compute_p50_us', 0):.0f} µs, p99 {t.get('compute_p99_us', 0):.0f} µs; "
             f"overruns {t.get('overruns', 0)}"
         )
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+    import socket
+
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
 
 
 def _int(value: Any) -> int:

@@ -28,9 +28,10 @@ from typing import Any
 from cellctl.channels import Channel, ChannelError
 from cellctl.config import CellConfig
 from cellctl.messages import FusedCommand, GestureEvent, LoopCommand, PredictorWarning, VoiceInput
-from cellctl.telemetry import TelemetryHandle, TelemetryReader
+from cellctl.telemetry import STATUS_NAMES, TelemetryHandle, TelemetryReader
 
 log = logging.getLogger("cellctl.web")
+TIMING_REFRESH_S = 0.5  # the timing percentiles copy ~2500 telemetry rows: not on every request
 
 
 @dataclass(frozen=True)
@@ -66,11 +67,24 @@ class ChannelCellLink:
         self._lock = threading.Lock()  # the app may call from several threads; the reader has one cursor
         self._fused: collections.deque[FusedCommand] = collections.deque(maxlen=256)
         self._last_warning: PredictorWarning | None = None
+        self._timing: dict[str, Any] = {}
+        self._timing_at = -math.inf
         self.counters: collections.Counter[str] = collections.Counter()
 
     def status(self) -> dict[str, Any]:
+        """The latest tick on every call; the timing window's percentiles at most every ``TIMING_REFRESH_S``."""
         with self._lock:
-            summary = self._reader.summary(self._window)
+            now = time.monotonic()
+            if not self._timing or now - self._timing_at >= TIMING_REFRESH_S:
+                self._timing = self._reader.summary(self._window).get("timing", {})
+                self._timing_at = now
+            summary = {
+                "loop_status": STATUS_NAMES.get(self._reader.status, "unknown"),
+                "ticks": self._reader.head,
+                "realtime": self._reader.realtime(),
+                "timing": self._timing,
+                "latest": self._reader.latest(),
+            }
         return status_body(summary, self._info, self._last_warning, self.counters)
 
     def send_loop_command(self, command: LoopCommand) -> None:

@@ -90,16 +90,16 @@ def main(args: argparse.Namespace) -> int:
     print(f"  scripts    primary {bound.primary}, secondary {bound.secondary}, real-time {bound.realtime}", flush=True)
     print("Ctrl-C to stop.", flush=True)
     stopped = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stopped.set())
+    # explicit handlers: SIGINT may arrive ignored (a background job), and SIGTERM should stop cleanly too
+    previous = {sig: signal.signal(sig, lambda *_: stopped.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while not stopped.wait(0.5):
+        while not stopped.wait(0.2):
             if not sim.reactor.running:
                 print("cellctl sim: the controller thread died", file=sys.stderr)
                 return 1
-    except KeyboardInterrupt:
-        pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         sim.stop()
     print("simulator stopped", flush=True)
     return 0

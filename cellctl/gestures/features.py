@@ -34,6 +34,7 @@ from cellctl.gestures.frames import (
 ENCODER_VERSION = 1
 POSE_FEATURE_LANDMARKS = (0, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24)
 _N_POSE_F = len(POSE_FEATURE_LANDMARKS)
+_POSE_SEL = np.array(POSE_FEATURE_LANDMARKS)
 _HAND_BLOCK = 1 + 3 + (N_HAND - 1) * 3
 FEATURE_LAYOUT: tuple[tuple[str, int, int], ...] = (
     ("pose_xyz_body", 0, 3 * _N_POSE_F),
@@ -65,6 +66,26 @@ def layout_description() -> list[dict[str, object]]:
     return [{"name": n, "start": a, "stop": b, "doc": doc[n]} for n, a, b in FEATURE_LAYOUT]
 
 
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis, written out: bitwise the same for any batch size (R3)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _norm3(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(_dot3(a, a))
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _in_axes(axes: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vectors v (T, K, 3) in the per-frame axes (T, 3, 3) (rows are the axes)."""
+    return np.stack([_dot3(v, axes[:, None, k, :]) for k in range(3)], axis=-1)
+
+
 def assign_hands(
     pose_xyz: np.ndarray, pose_visible: np.ndarray, hands_xyz: np.ndarray, hands_present: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +93,7 @@ def assign_hands(
     wrists = pose_xyz[:, [L_WRIST, R_WRIST]]  # (T, 2, 3)
     wrist_ok = pose_visible[:, [L_WRIST, R_WRIST]]  # (T, 2)
     hand_wrists = hands_xyz[:, :, H_WRIST]  # (T, 2, 3)
-    d = np.linalg.norm(hand_wrists[:, :, None, :] - wrists[:, None, :, :], axis=-1)  # (T, hand, wrist)
+    d = _norm3(hand_wrists[:, :, None, :] - wrists[:, None, :, :])  # (T, hand, wrist)
     both_hands = hands_present[:, 0] & hands_present[:, 1]
     one_hand = hands_present[:, 0] ^ hands_present[:, 1]
     both_wrists = wrist_ok[:, 0] & wrist_ok[:, 1]
@@ -105,14 +126,15 @@ def body_frames(
     left_sh, right_sh = pose_xyz[:, L_SHOULDER], pose_xyz[:, R_SHOULDER]
     origin = 0.5 * (left_sh + right_sh)
     across = left_sh - right_sh
-    scale = np.linalg.norm(across, axis=1)
-    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
-    lateral = across - np.outer(across @ up, up)
-    lat_norm = np.linalg.norm(lateral, axis=1)
+    scale = _norm3(across)
+    up = np.asarray(up, dtype=np.float64)
+    up = up / float(np.sqrt(up[0] ** 2 + up[1] ** 2 + up[2] ** 2))
+    lateral = across - _dot3(across, up)[:, None] * up
+    lat_norm = _norm3(lateral)
     valid = pose_visible[:, L_SHOULDER] & pose_visible[:, R_SHOULDER] & (scale > 1e-6) & (lat_norm > 0.3 * scale)
     lateral = np.where(valid[:, None], lateral / np.maximum(lat_norm, 1e-12)[:, None], 0.0)
-    forward = np.cross(lateral, up)
-    axes = np.stack([lateral, forward, np.broadcast_to(up, lateral.shape) * valid[:, None]], axis=1)
+    ups = np.where(valid[:, None], up, 0.0)
+    axes = np.stack([lateral, _cross3(lateral, ups), ups], axis=1)
     return origin, axes, np.where(valid, scale, 1.0), valid
 
 
@@ -124,28 +146,31 @@ def encode_arrays(
     up: np.ndarray,
     visibility_threshold: float,
 ) -> np.ndarray:
-    """Feature rows (T, FEATURE_SIZE) float32 from stacked landmark arrays (T, ...)."""
+    """Feature rows (T, FEATURE_SIZE) float32 from stacked landmark arrays (T, ...).
+
+    Every operation is element-wise per frame (no BLAS reductions), so one frame encodes bitwise
+    the same alone as inside a sequence.
+    """
     pose_visible = pose_visibility >= visibility_threshold
     hands, present = assign_hands(pose_xyz, pose_visible, hands_xyz, hands_present)
     origin, axes, scale, valid = body_frames(pose_xyz, pose_visible, up)
     n = len(pose_xyz)
     out = np.zeros((n, FEATURE_SIZE), dtype=np.float64)
 
-    sel = list(POSE_FEATURE_LANDMARKS)
-    vis = pose_visible[:, sel] & valid[:, None]
-    rel = np.einsum("tij,tkj->tki", axes, pose_xyz[:, sel] - origin[:, None, :]) / scale[:, None, None]
+    vis = pose_visible[:, _POSE_SEL] & valid[:, None]
+    rel = _in_axes(axes, pose_xyz[:, _POSE_SEL] - origin[:, None, :]) / scale[:, None, None]
     out[:, : 3 * _N_POSE_F] = np.where(vis[..., None], rel, 0.0).reshape(n, -1)
     out[:, 3 * _N_POSE_F : 4 * _N_POSE_F] = vis
 
     for side in (0, 1):
         base = 4 * _N_POSE_F + side * _HAND_BLOCK
         wrist = hands[:, side, H_WRIST]
-        hand_scale = np.linalg.norm(hands[:, side, H_MIDDLE_MCP] - wrist, axis=1)
+        hand_scale = _norm3(hands[:, side, H_MIDDLE_MCP] - wrist)
         ok = present[:, side] & valid & (hand_scale > 1e-6)
         out[:, base] = ok
-        pos = np.einsum("tij,tj->ti", axes, wrist - origin) / scale[:, None]
+        pos = _in_axes(axes, (wrist - origin)[:, None, :])[:, 0] / scale[:, None]
         out[:, base + 1 : base + 4] = np.where(ok[:, None], pos, 0.0)
-        shape = np.einsum("tij,tkj->tki", axes, hands[:, side, 1:] - wrist[:, None, :])
+        shape = _in_axes(axes, hands[:, side, 1:] - wrist[:, None, :])
         shape /= np.maximum(hand_scale, 1e-6)[:, None, None]
         out[:, base + 4 : base + _HAND_BLOCK] = np.where(ok[:, None, None], shape, 0.0).reshape(n, -1)
     return np.clip(out, -FEATURE_CLIP, FEATURE_CLIP).astype(np.float32)

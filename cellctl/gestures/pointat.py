@@ -237,20 +237,24 @@ class PointAtFilter:
         self.settings = settings
         self._rays: deque[PointingRay] = deque(maxlen=max(1, settings.filter_frames))
         self._area: str | None = None
+        self._misses = 0
         self.result = PointAtResult(None, "no-arm")
 
     def reset(self) -> None:
         self._rays.clear()
         self._area = None
+        self._misses = 0
         self.result = PointAtResult(None, "no-arm")
 
     def update(self, frame: LandmarkFrame) -> PointAtResult:
+        """Add a frame; a frame without a pointing arm keeps the last result for up to ``filter_frames`` frames."""
         ray = pointing_ray(frame, self.geometry, self.settings)
         if ray is None:
-            self._rays.clear()
-            self._area = None
-            self.result = PointAtResult(None, "no-arm")
+            self._misses += 1
+            if self._misses > self.settings.filter_frames:
+                self.reset()
             return self.result
+        self._misses = 0
         if self._rays and self._rays[-1].side != ray.side:
             self._rays.clear()
         self._rays.append(ray)

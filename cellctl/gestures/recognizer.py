@@ -162,9 +162,11 @@ class GestureRecognizer:
         area, sigma = None, None
         if candidate == GestureId.POINT_AT and self._filter is not None:
             area, sigma = self._filter.result.area, self._filter.result.uncertainty_rad
+            if area is None and self._active == GestureId.POINT_AT:
+                area = self._active_area  # a point-at keeps its area through a brief loss of the arm
         new = candidate != self._active
         repeat = stamp_s - self._last_emit_s >= self.settings.repeat_s
-        moved = candidate == GestureId.POINT_AT and area != self._active_area
+        moved = candidate == GestureId.POINT_AT and area is not None and area != self._active_area
         if not (new or repeat or moved):
             return None
         self._active, self._active_area, self._last_emit_s = candidate, area, stamp_s

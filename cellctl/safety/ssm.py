@@ -33,7 +33,9 @@ def speed_bound(
 
     Edges (safety.md §2.4): a negative bound means the separation is below the protective distance
     even at standstill; a negative radicand (or a NaN input) returns :data:`INSIDE` (−∞), never NaN.
-    ``a_brake`` must be > 0.
+    ``a_brake`` must be > 0. Monotone: increasing in ``D'``, decreasing in ``v_h`` and ``t_r``, and
+    increasing in ``a_brake`` wherever the bound is ≥ 0 (below the threshold a larger ``a`` makes the
+    negative bound more negative).
     """
     d = np.asarray(d_prime_m, dtype=float)
     vh = np.asarray(v_human_m_s, dtype=float)
@@ -41,11 +43,11 @@ def speed_bound(
     at = a * np.asarray(t_react_s, dtype=float)
     radicand = vh * vh + at * at + 2.0 * a * d
     ok = radicand >= 0.0  # False for NaN as well
-    denom = np.sqrt(np.where(ok, radicand, 0.0)) + at + vh
-    numer = 2.0 * a * (d - vh * t_react_s)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        denom = np.sqrt(np.where(ok, radicand, 0.0)) + at + vh
+        numer = 2.0 * a * (d - vh * t_react_s)
         bound = np.where(denom > 0.0, numer / np.where(denom > 0.0, denom, 1.0), 0.0)
-    bound = np.where(ok, bound, INSIDE)
+    bound = np.where(ok, np.where(d == np.inf, np.inf, bound), INSIDE)
     return float(bound) if bound.ndim == 0 else bound
 
 

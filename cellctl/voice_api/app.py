@@ -32,7 +32,7 @@ from cellctl.cell_link import CellLink
 from cellctl.config import CellConfig, ConfigError
 from cellctl.voice_api.audit_log import AuditLog
 from cellctl.voice_api.dialogue import Actor, DialogueError, DialogueManager
-from cellctl.voice_api.envelope import EnvelopeError, parse_request
+from cellctl.voice_api.envelope import EnvelopeError, parse_request, speech_response
 from cellctl.voice_api.intents import IntentError, known_areas
 from cellctl.voice_api.notifier import Notifier
 from cellctl.voice_api.prompts import PromptRequestError
@@ -65,6 +65,8 @@ _ALEXA_EXAMPLE = {
                 "intent": {"name": "PlaceObjectIntent", "confirmationStatus": "NONE",
                            "slots": {"area": {"name": "area", "value": "left side", "confirmationStatus": "NONE"}}}},
 }  # fmt: skip
+
+_UNREACHABLE = "I could not reach the robot controller. Use the emergency stop if you need to stop it now."
 
 _DESCRIPTION = """\
 The voice channel of a cellctl robot cell: an Alexa custom-skill webhook (`POST /alexa`) and a
@@ -210,7 +212,7 @@ def _announce(service: VoiceService, token_count: int) -> None:
         log.warning(
             "\n" + "!" * 78 + "\n!! VOICE API IN LOCAL MODE: Amazon request signatures are NOT checked.\n"
             "!! POST /alexa accepts any caller holding an operator bearer token (simulators, tests).\n"
-            "!! Use voice.mode = \"production\" for a real Alexa skill.\n" + "!" * 78
+            '!! Use voice.mode = "production" for a real Alexa skill.\n' + "!" * 78
         )
     else:
         log.info("voice API in production mode: Alexa signatures, timestamps and skill id %s are checked",
@@ -264,7 +266,7 @@ def _install_errors(app: FastAPI) -> None:
 
     @app.exception_handler(DialogueError)
     async def dialogue_error(_request: Request, exc: DialogueError) -> JSONResponse:
-        names = {404: "not found", 409: "conflict", 422: "invalid", 429: "too many"}
+        names = {404: "not found", 409: "conflict", 422: "invalid", 429: "too many", 503: "cell unavailable"}
         return JSONResponse(error_body(names.get(exc.status, "bad request"), exc.message, **exc.info),
                             status_code=exc.status)  # fmt: skip
 
@@ -356,8 +358,10 @@ async def handle_alexa(service: VoiceService, request: Request) -> JSONResponse:
     except EnvelopeError as exc:
         return _alexa_reject(service, remote, str(exc))
     except DialogueError as exc:
-        return JSONResponse(error_body("conflict" if exc.status == 409 else "bad request", exc.message),
-                            status_code=exc.status)  # fmt: skip
+        log.warning("POST /alexa %s: %s", req.request_type, exc.message)
+        if exc.status == 503:  # say it: the operator must know the robot did not get the command
+            return JSONResponse(speech_response(_UNREACHABLE, end_session=True))
+        return JSONResponse(error_body("cannot handle", exc.message), status_code=exc.status)
     return JSONResponse(response)
 
 

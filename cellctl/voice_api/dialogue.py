@@ -64,6 +64,12 @@ class CapacityError(DialogueError):
     status = 429
 
 
+class CellUnavailableError(DialogueError):
+    """The link to the loop or fusion refused a message (channel closed or full of rejects)."""
+
+    status = 503
+
+
 @dataclass(frozen=True)
 class Actor:
     """Who asked for a change and how: for the audit log and the loop command's ``source``."""
@@ -360,17 +366,14 @@ class DialogueManager:
         raise ConflictError(f"prompt {prompt.id} is {prompt.state.value} already", prompt=prompt.to_dict())
 
     def _answer(self, prompt: Prompt, value: str, actor: Actor, utterance: str, result: TurnResult) -> None:
-        now = self._clock()
-        prompt.state = PromptState.ANSWERED
-        prompt.answer, prompt.answered_by, prompt.answered_via = value, actor.identity, actor.via
-        prompt.answered_at = prompt.ended_at = now
+        # Send first: if the cell refuses (CellUnavailableError), the prompt stays open for a retry.
         voice = prompt.voice_for(value)
         spec = prompt.spec
         if voice is not None:
             area = value if spec.kind == "elicit" else None
             vi = VoiceInput(command=voice, stamp_s=self._monotonic(), area=area, text=utterance or value,
                             source="prompt-answer", prompt_id=prompt.id)  # fmt: skip
-            self._link.send_voice_input(vi)
+            self._send_voice(vi)
             result.voice_inputs.append(vi)
         detail = json.dumps({
             "prompt_id": prompt.id, "answer": value, "dialog": spec.dialog, "correlation_id": spec.correlation_id,
@@ -381,6 +384,9 @@ class DialogueManager:
         if relax:
             why = f"answer {value!r} to {prompt.id}"
             result.loop_commands.append(self._loop(relax, actor, why, spec.trajectory_id))
+        prompt.state = PromptState.ANSWERED
+        prompt.answer, prompt.answered_by, prompt.answered_via = value, actor.identity, actor.via
+        prompt.answered_at = prompt.ended_at = self._clock()
         result.answered = prompt.to_dict()
         result.messages.append(_ACK.get(voice, "OK.") if voice is not None else "OK.")
         self._emit("prompt.answered", spec.conversation_id, {"prompt": prompt.to_dict()})
@@ -502,9 +508,22 @@ class DialogueManager:
     def _loop(self, kind: str, actor: Actor, detail: str, trajectory_id: int | None) -> LoopCommand:
         command = LoopCommand(kind=kind, stamp_s=self._monotonic(), source=actor.source, detail=detail,
                               trajectory_id=trajectory_id)  # fmt: skip
-        self._link.send_loop_command(command)
+        try:
+            self._link.send_loop_command(command)
+        except Exception as exc:
+            self.counters["loop_command_failed"] += 1
+            log.error("the loop did not take the %s command: %s", kind, exc)
+            raise CellUnavailableError(f"the control loop did not take the {kind} command: {exc}") from None
         self._emit("command.sent", None, {"kind": kind, "source": actor.source, "detail": detail})
         return command
+
+    def _send_voice(self, voice: VoiceInput) -> None:
+        try:
+            self._link.send_voice_input(voice)
+        except Exception as exc:
+            self.counters["voice_input_failed"] += 1
+            log.error("fusion did not take the voice input %s: %s", voice.command.name, exc)
+            raise CellUnavailableError(f"fusion did not take the voice input: {exc}") from None
 
     # --------------------------------------------------------------------- turns
     def handle_turn(
@@ -600,7 +619,7 @@ class DialogueManager:
         assert voice is not None
         vi = VoiceInput(command=voice, stamp_s=self._monotonic(), area=meaning.area,
                         text=meaning.text or _describe(meaning), source=actor.via)  # fmt: skip
-        self._link.send_voice_input(vi)
+        self._send_voice(vi)
         result.voice_inputs.append(vi)
         relax = RELAXING_LOOP_KIND.get(voice)
         if relax:
@@ -658,4 +677,3 @@ def _describe(meaning: Interpretation) -> str:
 
 def _area_phrase(area: str) -> str:
     return {"box": "in the box", "front": "in front", "back": "at the back"}.get(area, f"on the {area}")
-

@@ -81,7 +81,7 @@ def parse_request(doc: Any) -> AlexaRequest:
     if not isinstance(doc, dict):
         raise EnvelopeError(f"the body must be a JSON object, got {type(doc).__name__}")
     if doc.get("version") != "1.0":
-        raise EnvelopeError(f"version must be \"1.0\", got {doc.get('version')!r}")
+        raise EnvelopeError(f'version must be "1.0", got {doc.get("version")!r}')
     request = doc.get("request")
     if not isinstance(request, dict):
         raise EnvelopeError("request must be an object")

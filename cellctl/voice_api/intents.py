@@ -135,10 +135,7 @@ _UNIT_S = {
     "h": 3600.0, "hour": 3600.0, "hours": 3600.0,
 }  # fmt: skip
 _ISO_DURATION = re.compile(r"^PT(?:(\d+(?:\.\d+)?)H)?(?:(\d+(?:\.\d+)?)M)?(?:(\d+(?:\.\d+)?)S)?$", re.IGNORECASE)
-_DURATION = re.compile(
-    r"(?P<num>\d+(?:\.\d+)?|(?:(?:twenty|thirty|forty|fifty|sixty|seventy|eighty|ninety)[ -])?[a-z]+)"
-    r"(?: of (?:a|an))?\s*(?:a |an )?(?P<unit>seconds?|secs?|s|minutes?|mins?|m|hours?|h)\b"
-)
+_FILLERS = frozenset({"of", "and"})
 
 
 def parse_duration_s(value: str | None) -> float | None:
@@ -150,29 +147,43 @@ def parse_duration_s(value: str | None) -> float | None:
     if iso and any(iso.groups()):
         hours, minutes, seconds = (float(g) if g else 0.0 for g in iso.groups())
         return _valid_wait(hours * 3600.0 + minutes * 60.0 + seconds)
-    match = _DURATION.search(_clean(text))
-    if not match:
+    words = _clean(text).replace("-", " ").split()
+    for i, word in enumerate(words):
+        if word in _UNIT_S:
+            number = _number_before(words, i)
+            if number is not None:
+                return _valid_wait(number * _UNIT_S[word])
+    return None
+
+
+def _number_before(words: list[str], unit_index: int) -> float | None:
+    """The number spoken just before a unit: "25", "twenty five", "a", "half a", "a couple of"."""
+    tokens: list[str] = []
+    j = unit_index - 1
+    while j >= 0 and (words[j] in _NUMBER_WORDS or words[j] in _FILLERS or _is_decimal(words[j])):
+        tokens.insert(0, words[j])
+        j -= 1
+    tokens = [t for t in tokens if t not in _FILLERS]
+    if not tokens:
         return None
-    number = _number(match.group("num"))
-    if number is None:
-        return None
-    return _valid_wait(number * _UNIT_S[match.group("unit")])
+    decimals = [float(t) for t in tokens if _is_decimal(t)]
+    if decimals:
+        return decimals[-1]
+    if "half" in tokens:
+        return 0.5
+    if "couple" in tokens or "few" in tokens:
+        return float(_NUMBER_WORDS["couple" if "couple" in tokens else "few"])
+    values = [_NUMBER_WORDS[t] for t in tokens if t not in ("a", "an")]
+    return float(sum(values)) if values else 1.0
+
+
+def _is_decimal(word: str) -> bool:
+    return re.fullmatch(r"\d+(?:\.\d+)?", word) is not None
 
 
 def duration_text(seconds: float) -> str:
     """The canonical duration string that travels in ``VoiceInput.area`` for WAIT_TIME."""
     return f"{seconds:g} seconds"
-
-
-def _number(word: str) -> float | None:
-    try:
-        return float(word)
-    except ValueError:
-        pass
-    parts = re.split(r"[ -]", word)
-    if not all(p in _NUMBER_WORDS for p in parts):
-        return None
-    return float(sum(_NUMBER_WORDS[p] for p in parts))
 
 
 def _valid_wait(seconds: float) -> float | None:
@@ -242,7 +253,7 @@ def _text_slots(name: str, clean: str, areas: tuple[str, ...]) -> dict[str, str]
     if name == "PlaceObjectIntent":
         area = _find_area(clean, areas)
         if area:
-            slots["area"] = area
+            slots["area"] = normalize_area(area, areas) or area
         part = next((p for p in PART_WORDS if re.search(rf"\b{p}\b", clean)), None)
         if part:
             slots["part"] = part

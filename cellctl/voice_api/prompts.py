@@ -234,9 +234,7 @@ def _parse_answers(raw: Any, template: DialogTemplate | None, kind: str) -> dict
     return answers
 
 
-def _parse_expected(
-    raw: Any, kind: str, answers: dict[str, VoiceId | None], areas: tuple[str, ...]
-) -> tuple[str, ...]:
+def _parse_expected(raw: Any, kind: str, answers: dict[str, VoiceId | None], areas: tuple[str, ...]) -> tuple[str, ...]:
     if kind == "inform":
         if raw not in (None, []):
             raise PromptRequestError("an inform prompt expects no answer; leave 'expected' out")

@@ -1,6 +1,5 @@
 """The versioned REST API: status, conversations, prompts, events (poll and SSE), commands."""
 
-
 import json
 from collections.abc import AsyncIterator, Callable
 from typing import Annotated, Any
@@ -108,13 +107,20 @@ def build_router(service: VoiceService) -> APIRouter:
         command = manager.loop_command(kind, actor(identity, request), reason)
         return {"sent": kind, "source": command.source, "stamp_s": command.stamp_s}
 
-    @router.post("/commands/stop", tags=["commands"], summary="stop the robot at once (any valid token)")
-    async def stop(request: Request, identity: AnyToken, body: ReasonIn | None = None) -> dict:
-        return loop_command("stop", identity, request, body.reason if body else "")
+    cautious_body = {"requestBody": {"required": False, "content": {"application/json": {
+        "schema": ReasonIn.model_json_schema(), "example": {"reason": "HMI button"}}}}}  # fmt: skip
 
-    @router.post("/commands/pause", tags=["commands"], summary="pause the robot at once (any valid token)")
-    async def pause(request: Request, identity: AnyToken, body: ReasonIn | None = None) -> dict:
-        return loop_command("pause", identity, request, body.reason if body else "")
+    @router.post("/commands/stop", tags=["commands"], openapi_extra=cautious_body,
+                 summary="stop the robot at once (any valid token; a malformed body never blocks a stop)")  # fmt: skip
+    async def stop(request: Request, identity: AnyToken) -> dict[str, Any]:
+        reason, note = await _lenient_reason(request)
+        return loop_command("stop", identity, request, reason) | note
+
+    @router.post("/commands/pause", tags=["commands"], openapi_extra=cautious_body,
+                 summary="pause the robot at once (any valid token; a bad body never blocks a pause)")  # fmt: skip
+    async def pause(request: Request, identity: AnyToken) -> dict[str, Any]:
+        reason, note = await _lenient_reason(request)
+        return loop_command("pause", identity, request, reason) | note
 
     @router.post("/commands/resume", tags=["commands"],
                  summary="ask the loop to resume; it re-checks separation before it speeds up")  # fmt: skip
@@ -180,9 +186,7 @@ def build_router(service: VoiceService) -> APIRouter:
 
     @router.post("/conversations/{conversation_id}/messages", tags=["conversations"],
                  summary="post an operator turn; returns the robot's reply", responses=_ok(_TURN_EXAMPLE))  # fmt: skip
-    async def post_message(
-        conversation_id: str, body: MessageIn, request: Request, identity: Operator
-    ) -> JSONResponse:
+    async def post_message(conversation_id: str, body: MessageIn, request: Request, identity: Operator) -> JSONResponse:
         who = actor(identity, request)
 
         def run() -> tuple[int, dict[str, Any]]:
@@ -333,6 +337,19 @@ def fused_dict(f: FusedCommand) -> dict[str, Any]:
                      for g in f.gestures],
         "voices": [voice_dict(v) for v in f.voices],
     }  # fmt: skip
+
+
+async def _lenient_reason(request: Request) -> tuple[str, dict[str, str]]:
+    """The optional ``{"reason": ...}`` of a stop or pause; anything else is ignored (and said so), never refused."""
+    raw = await request.body()
+    if not raw.strip():
+        return "", {}
+    try:
+        reason = ReasonIn.model_validate_json(raw).reason
+        return reason, {}
+    except ValueError as exc:
+        first = str(exc).splitlines()[0][:200]
+        return "", {"note": f"body ignored ({first}); the command was sent anyway"}
 
 
 def _cursor(after: int | None, last_event_id: str | None) -> int | None:

@@ -17,9 +17,7 @@ class _Strict(BaseModel):
 
 
 class ConversationIn(_Strict):
-    model_config = ConfigDict(
-        extra="forbid", strict=True, json_schema_extra={"examples": [{"channel": "hmi"}, {}]}
-    )
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [{"channel": "hmi"}, {}]})
     channel: str = Field(default="rest", min_length=1, max_length=32, pattern=r"^[a-z0-9_.-]+$")
 
 
@@ -125,4 +123,3 @@ class GestureIn(_Strict):
     confidence: float = Field(default=1.0, ge=0.0, le=1.0)
     area: str | None = Field(default=None, max_length=32)
     pointing_uncertainty_rad: float | None = Field(default=None, ge=0.0, le=3.2)
-

@@ -18,15 +18,9 @@ from voice_kit import (
     signed_post,
     speech_of,
 )
+from voice_kit import warning as _warning
 
-from cellctl.messages import PredictorWarning, VoiceId
-
-
-def _warning(trajectory_id: int = 17, text: str = "I need to pass, can you move?") -> PredictorWarning:
-    return PredictorWarning(trajectory_id=trajectory_id, t_rem_s=8.0, t_virt_s=11.0, seconds_lost=3.0,
-                            slowdown_in_s=2.0, s_slowdown=0.4, min_alpha=0.2, robot_part="forearm",
-                            human_part="torso", near_area="left", min_separation_m=0.4, human_model="static",
-                            suggested_action="ask_to_move", text=text)  # fmt: skip
+from cellctl.messages import VoiceId
 
 
 class Session:

@@ -83,15 +83,18 @@ def test_equivalent_cert_urls_share_one_cache_entry(pki):
     cell, fetcher = _cell(pki)
     for url in (CERT_URL, CERT_URL.replace("s3.amazonaws.com", "S3.AMAZONAWS.COM:443"),
                 CERT_URL.replace("/echo.api/", "/echo.api/../echo.api/")):  # fmt: skip
-        assert signed_post(cell.client, pki, alexa_body(intent("AMAZON.HelpIntent"), cell.clock), url=url).status_code == 200
+        assert (
+            signed_post(cell.client, pki, alexa_body(intent("AMAZON.HelpIntent"), cell.clock), url=url).status_code
+            == 200
+        )
     assert fetcher.calls == [CERT_URL]
 
 
 def test_header_names_are_case_insensitive(pki):
     cell, _ = _cell(pki)
     raw = json.dumps(alexa_body(intent("AMAZON.HelpIntent"), cell.clock)).encode()
-    response = cell.client.post("/alexa", content=raw, headers={
-        "content-type": "application/json", "signaturecertchainurl": CERT_URL, "SIGNATURE-256": pki.sign(raw)})  # fmt: skip
+    headers = {"content-type": "application/json", "signaturecertchainurl": CERT_URL, "SIGNATURE-256": pki.sign(raw)}
+    response = cell.client.post("/alexa", content=raw, headers=headers)
     assert response.status_code == 200
 
 
@@ -221,7 +224,9 @@ def test_a_replayed_request_is_rejected(pki):
 
 def test_a_bearer_token_does_not_replace_the_signature_in_production(pki):
     cell, _ = _cell(pki)
-    response = cell.client.post("/alexa", json=alexa_body(intent("UserMovedIntent"), cell.clock), headers=auth(OPERATOR))
+    response = cell.client.post(
+        "/alexa", json=alexa_body(intent("UserMovedIntent"), cell.clock), headers=auth(OPERATOR)
+    )
     assert response.status_code == 400
     _nothing_happened(cell)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 from voice_kit import CONTROLLER, OPERATOR, VIEWER, auth, make_cell
-from test_voice_alexa_dialogue import _warning
+from voice_kit import warning as _warning
 
 from cellctl.messages import VoiceId
 
@@ -178,7 +178,12 @@ def test_predictor_warning_becomes_one_prompt_per_trajectory():
     (prompt,) = cell.service.manager.list_prompts()
     spec = prompt.spec
     assert (spec.text, spec.dialog, spec.correlation_id, spec.trajectory_id, spec.source) == (
-        "I need to pass on your left, can you move?", "MoveAway", "trajectory:17", 17, "predictor")
+        "I need to pass on your left, can you move?",
+        "MoveAway",
+        "trajectory:17",
+        17,
+        "predictor",
+    )
     assert cell.service.counters["robot_prompts_duplicate"] == 2
 
 

@@ -3,7 +3,18 @@
 from __future__ import annotations
 
 import pytest
-from voice_kit import CERT_URL, CONTROLLER, OPERATOR, VIEWER, DictFetcher, alexa_body, auth, intent, make_cell, signed_post
+from voice_kit import (
+    CERT_URL,
+    CONTROLLER,
+    OPERATOR,
+    VIEWER,
+    DictFetcher,
+    alexa_body,
+    auth,
+    intent,
+    make_cell,
+    signed_post,
+)
 
 from cellctl.messages import FusedCommand, FusedId, GestureId, VoiceId
 
@@ -69,7 +80,9 @@ def test_a_conversation_entirely_over_rest():
         assert kind in kinds
     closed = client.delete(f"/v1/conversations/{cid}", headers=auth(OPERATOR)).json()
     assert closed["state"] == "closed"
-    assert client.post(f"/v1/conversations/{cid}/messages", json={"text": "hi"}, headers=auth(OPERATOR)).status_code == 409
+    assert (
+        client.post(f"/v1/conversations/{cid}/messages", json={"text": "hi"}, headers=auth(OPERATOR)).status_code == 409
+    )
 
 
 def test_message_errors():
@@ -120,7 +133,9 @@ def _stop_channels(pki):
                                 headers=auth(OPERATOR))  # fmt: skip
 
     def alexa_local(cell):
-        return cell.client.post("/alexa", json=alexa_body(intent("StopRobotIntent"), cell.clock), headers=auth(OPERATOR))
+        return cell.client.post(
+            "/alexa", json=alexa_body(intent("StopRobotIntent"), cell.clock), headers=auth(OPERATOR)
+        )
 
     def alexa_builtin(cell):
         return cell.client.post("/alexa", json=alexa_body(intent("AMAZON.StopIntent"), cell.clock),
@@ -179,7 +194,10 @@ def test_gesture_endpoint():
     (event,) = cell.link.gesture_events
     assert (event.gesture, event.area, event.confidence) == (GestureId.POINT_AT, "left", 0.8)
     assert cell.client.post("/v1/gestures", json={"gesture": "WAVE"}, headers=auth(OPERATOR)).status_code == 422
-    assert cell.client.post("/v1/gestures", json={"gesture": "STOP", "confidence": 2}, headers=auth(OPERATOR)).status_code == 422
+    assert (
+        cell.client.post("/v1/gestures", json={"gesture": "STOP", "confidence": 2}, headers=auth(OPERATOR)).status_code
+        == 422
+    )
     off = make_cell(voice={"gesture_endpoint": False})
     assert off.client.post("/v1/gestures", json={"gesture": "STOP"}, headers=auth(OPERATOR)).status_code == 404
 
@@ -187,7 +205,9 @@ def test_gesture_endpoint():
 def test_status_fused_and_health():
     cell = make_cell()
     cell.link.status_body = {"robot": {"mode": "RUNNING"}, "safety": {"alpha": 0.5, "reason": "separation"}, "loop": {}}
-    cell.link.fused.append(FusedCommand(command=FusedId.PLACE_OBJECT_GIVEN_AREA, confidence=0.9, stamp_s=1.0, area="left"))
+    cell.link.fused.append(
+        FusedCommand(command=FusedId.PLACE_OBJECT_GIVEN_AREA, confidence=0.9, stamp_s=1.0, area="left")
+    )
     status = cell.client.get("/v1/status", headers=auth(VIEWER)).json()
     assert status["cell"]["safety"]["alpha"] == 0.5 and status["voice_api"]["mode"] == "local"
     fused = cell.client.get("/v1/fused", params={"limit": 5}, headers=auth(VIEWER)).json()["fused"]
@@ -210,3 +230,32 @@ def test_audit_endpoint_is_for_controllers():
     assert cell.client.get("/v1/audit", headers=auth(OPERATOR)).status_code == 403
     entries = cell.client.get("/v1/audit", headers=auth(CONTROLLER)).json()["entries"]
     assert entries[-1]["action"] == "loop.stop"
+
+
+class RefusingLink(RecordingLink):
+    """A link whose channels refuse everything (as a closed channel does)."""
+
+    def send_loop_command(self, command):
+        raise ValueError("channel closed")
+
+    def send_voice_input(self, voice):
+        raise ValueError("channel closed")
+
+
+def test_a_refusing_link_is_reported_never_hidden():
+    from cellctl.cell_link import LocalCellLink
+
+    link = RefusingLink(LocalCellLink())
+    cell = make_cell(link=link)
+    stop = cell.client.post("/v1/commands/stop", headers=auth(VIEWER))
+    assert stop.status_code == 503 and "did not take the stop" in stop.json()["detail"]
+    spoken = cell.client.post(
+        "/alexa", json=alexa_body(intent("AMAZON.StopIntent"), cell.clock), headers=auth(OPERATOR)
+    )
+    assert (
+        spoken.status_code == 200 and "could not reach the robot" in spoken.json()["response"]["outputSpeech"]["text"]
+    )
+    prompt = cell.client.post("/v1/prompts", json={"dialog": "MoveAway"}, headers=auth(CONTROLLER)).json()["prompt"]
+    answer = cell.client.post(f"/v1/prompts/{prompt['id']}/answer", json={"answer": "yes"}, headers=auth(OPERATOR))
+    assert answer.status_code == 503
+    assert cell.service.manager.get_prompt(prompt["id"]).state.value == "created"  # still open: retry possible

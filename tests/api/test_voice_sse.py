@@ -8,10 +8,10 @@ import time
 import httpx
 import pytest
 from voice_kit import CONTROLLER, OPERATOR, TOKENS, VIEWER, auth, config, live_server
+from voice_kit import warning as _warning
 
 from cellctl.cell_link import LocalCellLink
 from cellctl.voice_api.app import create_app
-from test_voice_alexa_dialogue import _warning
 
 TIMEOUT_S = 30.0  # generous: the machine may be loaded; nothing here measures speed
 

@@ -23,6 +23,7 @@ from fastapi.testclient import TestClient
 
 from cellctl.cell_link import LocalCellLink
 from cellctl.config import CellConfig, parse_config
+from cellctl.messages import PredictorWarning
 from cellctl.voice_api.app import create_app
 from cellctl.voice_api.verify import VerificationError
 
@@ -89,6 +90,13 @@ def make_cell(
     kwargs.setdefault("start_poller", False)
     app = create_app(config(**settings), link, clock=clock, **kwargs)
     return Cell(TestClient(app, base_url=BASE), link, clock, app)
+
+
+def warning(trajectory_id: int = 17, text: str = "I need to pass, can you move?") -> PredictorWarning:
+    return PredictorWarning(trajectory_id=trajectory_id, t_rem_s=8.0, t_virt_s=11.0, seconds_lost=3.0,
+                            slowdown_in_s=2.0, s_slowdown=0.4, min_alpha=0.2, robot_part="forearm",
+                            human_part="torso", near_area="left", min_separation_m=0.4, human_model="static",
+                            suggested_action="ask_to_move", text=text)  # fmt: skip
 
 
 # -------------------------------------------------------------------------- Alexa envelopes
@@ -159,9 +167,20 @@ def _ca(cn: str, key: rsa.RSAPrivateKey, issuer: x509.Certificate | None, issuer
         .not_valid_before(now - datetime.timedelta(days=3650))
         .not_valid_after(now + datetime.timedelta(days=3650))
         .add_extension(x509.BasicConstraints(ca=True, path_length=None if issuer is None else 0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
-                                     data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
-                                     encipher_only=False, decipher_only=False), critical=True)  # fmt: skip
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )  # fmt: skip
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(signer_key.public_key()), critical=False)
     )
@@ -191,10 +210,20 @@ class TestPki:
             .not_valid_before(self.now + datetime.timedelta(days=valid_from_days))
             .not_valid_after(self.now + datetime.timedelta(days=valid_to_days))
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=True,
-                                         data_encipherment=False, key_agreement=False, key_cert_sign=False,
-                                         crl_sign=False, encipher_only=False, decipher_only=False),
-                           critical=True)  # fmt: skip
+            .add_extension(
+                x509.KeyUsage(
+                    digital_signature=True,
+                    content_commitment=False,
+                    key_encipherment=True,
+                    data_encipherment=False,
+                    key_agreement=False,
+                    key_cert_sign=False,
+                    crl_sign=False,
+                    encipher_only=False,
+                    decipher_only=False,
+                ),
+                critical=True,
+            )  # fmt: skip
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
             .add_extension(x509.SubjectAlternativeName([x509.DNSName(san)]), critical=False)
             .add_extension(x509.SubjectKeyIdentifier.from_public_key(self.leaf_key.public_key()), critical=False)

@@ -208,7 +208,7 @@ def test_killed_loop_process_the_watchdog_stops_the_simulated_arm(runs, tmp_path
         assert run.wait() == 1, run.output
     out = run.output
     assert "FAULT: the control loop process died" in out and "killed by SIGKILL" in out
-    assert "RTDE watchdog stops the arm" in out
+    assert "RTDE watchdog stops the control program" in out
     assert "cell shut down because the control loop died" in out
 
 
@@ -230,3 +230,19 @@ def test_demo_runs_the_simulated_cell_end_to_end(runs, tmp_path):
     valid = arrays["human_valid"].astype(bool)
     assert valid.mean() > 0.5 and np.isfinite(arrays["human_points"][valid]).all()
     assert math.isfinite(float(np.nanmax(arrays["alpha"])))
+    audit = runs("audit", str(trace))
+    assert audit.wait() == 0, audit.output
+    assert "verdict: PASS" in audit.output
+
+
+@pytest.mark.slow
+def test_demo_trace_of_the_intrusion_passes_the_audit(runs, tmp_path):
+    """The README's main job with the operator walking into the path (~8 s) and out again (~15 s)."""
+    trace = tmp_path / "demo.npz"
+    run = runs("demo", "--duration", "20", "--port", "0", "--status-interval", "1", "--trace", str(trace))
+    assert run.wait(120) == 0, run.output
+    stopped = re.search(r"stopped for a person (\d+\.\d) s", run.output)
+    assert stopped and float(stopped.group(1)) > 1.0, run.output  # the operator really blocked the robot
+    audit = runs("audit", str(trace))
+    assert audit.wait() == 0, audit.output
+    assert "verdict: PASS" in audit.output

@@ -114,3 +114,33 @@ def test_real_time_scheduling_and_pinning_where_the_os_permits():
     if fifo is None:
         pytest.skip("this machine refuses SCHED_FIFO (the warning path is tested above)")
     assert policy == os.SCHED_FIFO and affinity == [cpu]
+
+
+def _supervisor(queue) -> None:
+    proc = LoopProcess(CellConfig(), "double", {"q0_rad": Q0, "paced": True}, realtime=False)
+    proc.start(timeout_s=100)
+    queue.put((proc.telemetry, [str(ch._block.path) for ch in (proc.channels.mailbox, proc.channels.human,
+                                                                proc.channels.events, proc.channels.snapshots,
+                                                                proc.channels.warnings)]))
+    time.sleep(600)  # killed by the test
+
+
+@pytest.mark.timeout(180)
+def test_a_loop_whose_supervisor_dies_stops_and_exits():
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    supervisor = ctx.Process(target=_supervisor, args=(queue,))
+    supervisor.start()
+    telemetry, paths = queue.get(timeout=150)
+    try:
+        from cellctl.telemetry import TelemetryReader
+
+        reader = TelemetryReader(telemetry)
+        assert reader.status == 1  # ready
+        supervisor.kill()
+        supervisor.join(10)
+        assert _wait(lambda: reader.status == STATUS_EXITED, 30)
+    finally:
+        for path in [*paths, str(telemetry.block.path)]:
+            if os.path.exists(path):
+                os.unlink(path)

@@ -179,7 +179,7 @@ def test_publisher_sends_over_the_udp_feed():
         sent = publisher.run(duration_s=0.2)
         assert sent > 5
         deadline = time.monotonic() + 5.0
-        while feed.stats()["accepted"] < sent and time.monotonic() < deadline:
+        while feed.stats()["received"] < sent and time.monotonic() < deadline:
             feed.poll()
             time.sleep(0.001)
         assert feed.stats()["rejected"] == 0 and feed.stats()["accepted"] >= 2

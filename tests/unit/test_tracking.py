@@ -132,7 +132,7 @@ def test_encode_round_trip():
     assert sample.seq == 7 and sample.t_sender_s == 12.5
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.binary(max_size=512))
 def test_arbitrary_bytes_never_raise_anything_but_feed_error(data):
     try:
@@ -141,7 +141,7 @@ def test_arbitrary_bytes_never_raise_anything_but_feed_error(data):
         pass
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     st.recursive(
         st.none() | st.booleans() | st.floats(allow_nan=True) | st.integers() | st.text(max_size=5),

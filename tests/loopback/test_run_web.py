@@ -1,0 +1,141 @@
+"""The web process's link to the cell (channels + telemetry) and the supervisor's helpers, in process."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from cellctl.channels import Channel
+from cellctl.config import CellConfig
+from cellctl.loop import ControlLoop, LoopChannels, model_from_config
+from cellctl.messages import LoopCommand, LoopEvent, PredictorWarning, VoiceId, VoiceInput
+from cellctl.run import DEFAULT_CYCLE_RAD, SWEEP_A_RAD, Cycler, RunStats, StatusFormatter, describe_event
+from cellctl.safety import SafetyScaler
+from cellctl.telemetry import TelemetryReader, TelemetryWriter, create_telemetry
+from cellctl.testing.double import DoubleBackend
+from cellctl.web_process import CellInfo, ChannelCellLink, WebChannels, bind_listener, build_app
+from sim_backend.operator import OperatorSource, demo_scene
+
+TOKEN = "test-token-0123456789abcdef"
+
+
+@pytest.fixture
+def cell():
+    """A control loop on the test double with the simulated operator, ticking in this process."""
+    config = CellConfig()
+    channels = LoopChannels.create(config, predictor=False)
+    handle = create_telemetry(512, config.loop.max_human_parts)
+    model = model_from_config(config)
+    backend = DoubleBackend(q0_rad=np.array(SWEEP_A_RAD))
+    scaler = SafetyScaler.from_config(model, config)
+    loop = ControlLoop(config, backend, scaler, human_source=OperatorSource(demo_scene()), mailbox=channels.mailbox,
+                       events=channels.events, telemetry=TelemetryWriter(handle), limits=model.limits)  # fmt: skip
+    web = WebChannels(
+        mailbox=channels.mailbox,
+        telemetry=handle,
+        robot_events=Channel.create("robot-events", slots=4, slot_bytes=16384, writers="many"),
+        fusion_in=Channel.create("fusion-in", slots=4, slot_bytes=4096, writers="many"),
+    )
+    link = ChannelCellLink(web, CellInfo(backend="double", robot="test double", human_source="sim"))
+    yield config, loop, link, web, handle
+    channels.unlink()
+    web.robot_events.unlink()
+    web.fusion_in.unlink()
+    handle.block.unlink()
+
+
+def test_status_reports_robot_safety_and_loop_figures(cell):
+    _config, loop, link, _web, _handle = cell
+    before = link.status()
+    assert before["loop"]["state"] == "unknown" and before["loop"]["ticks"] == 0
+    loop.submit(LoopCommand("path", 0.0, source="test", waypoints_rad=(DEFAULT_CYCLE_RAD[1],)))
+    loop.run(max_ticks=300)
+    body = link.status()
+    assert body["loop"]["state"] == "moving" and body["loop"]["ticks"] == 300
+    assert body["loop"]["trajectory_id"] == 1 and 0.0 < body["loop"]["s"] < body["loop"]["s_end"]
+    assert body["loop"]["timing"]["samples"] > 0
+    assert body["robot"]["backend"] == "double" and len(body["robot"]["q_rad"]) == 6
+    human = body["safety"]["human"]
+    assert human["source"] == "sim" and human["valid"] is True and human["reason"] == "" and human["parts"] == 6
+    assert 0.0 <= body["safety"]["alpha"] <= 1.0 and body["safety"]["min_separation_m"] > 1.0
+    assert body["predictor"]["last_warning"] is None
+
+
+def test_commands_reach_the_loop_mailbox(cell):
+    _config, loop, link, _web, _handle = cell
+    link.send_loop_command(LoopCommand("path", 0.0, source="rest", waypoints_rad=(DEFAULT_CYCLE_RAD[1],)))
+    loop.run(max_ticks=50)
+    assert loop.loop_state.name == "MOVING"
+    link.send_loop_command(LoopCommand("stop", 0.0, source="rest"))
+    loop.run(max_ticks=400)
+    assert loop.loop_state.name == "IDLE" and np.abs(loop.state.qd_rad_s).max() < 0.01
+    assert link.status()["web"]["loop_commands"] == 2
+
+
+def test_voice_inputs_go_to_fusion_and_a_full_channel_drops_the_oldest(cell):
+    _config, _loop, link, web, _handle = cell
+    for i in range(6):
+        link.send_voice_input(VoiceInput(VoiceId.CAN_GO, float(i)))
+    received = web.fusion_in.poll()
+    assert [v.stamp_s for v in received] == [2.0, 3.0, 4.0, 5.0]
+    assert link.counters["voice_inputs_dropped_oldest"] == 2
+
+
+def test_robot_events_and_the_last_warning(cell):
+    _config, _loop, link, web, _handle = cell
+    warning = PredictorWarning(7, 10.0, 14.0, 4.0, 2.0, 0.4, 0.0, "tool", "torso", "center", 0.3, "stationary",
+                               "step back", "I will have to slow down near the center area")  # fmt: skip
+    web.robot_events.put(warning)
+    web.robot_events.put({"type": "say", "text": "hello"})
+    assert link.poll_robot_events() == [warning, {"type": "say", "text": "hello"}]
+    assert link.status()["predictor"]["last_warning"]["seconds_lost"] == 4.0
+
+
+def test_the_voice_api_serves_status_through_the_link(cell):
+    config, loop, link, _web, _handle = cell
+    loop.run(max_ticks=20)
+    app = build_app(config, link, tokens={TOKEN: {"viewer"}})
+    with TestClient(app, base_url="http://127.0.0.1") as client:
+        assert client.get("/healthz").status_code == 200
+        assert client.get("/v1/status").status_code == 401
+        body = client.get("/v1/status", headers={"Authorization": f"Bearer {TOKEN}"}).json()
+    assert body["cell"]["loop"]["ticks"] == 20 and body["cell"]["robot"]["backend"] == "double"
+
+
+def test_status_line_stats_and_the_cycler(cell):
+    _config, loop, _link, _web, handle = cell
+    sent = []
+
+    class FakeLoopProcess:
+        def send(self, command):
+            sent.append(command)
+            loop.submit(command)
+
+    cycler = Cycler(FakeLoopProcess(), DEFAULT_CYCLE_RAD, retry_s=0.0)
+    stats = RunStats(TelemetryReader(handle))
+    reader = TelemetryReader(handle)
+    for _ in range(14):  # 2.8 s of robot time: the first leg and part of the second
+        cycler.step(reader.latest())
+        loop.run(max_ticks=100)
+        for event in loop.events:
+            cycler.on_event(event)
+        loop.events.clear()
+        stats.update()
+    assert [c.waypoints_rad[0] for c in sent[:2]] == [DEFAULT_CYCLE_RAD[1], DEFAULT_CYCLE_RAD[0]]
+    assert len(stats.trajectories) >= 2 and stats.moving_ticks > 800
+    assert "trajectories" in stats.summary()
+    line = StatusFormatter(reader, 0.0).line()
+    assert "α" in line and "sep" in line and "human ok" in line
+    assert describe_event(LoopEvent("state", 0.0, "fault", "robot reports a protective stop", {"previous": "moving"}))
+    assert describe_event(LoopEvent("state", 0.0, "moving", "trajectory 3", {"previous": "idle"})) is None
+
+
+def test_bind_listener_reports_a_taken_port():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        with pytest.raises(OSError, match=r"cannot listen on 127.0.0.1:\d+ for the web API"):
+            bind_listener("127.0.0.1", taken.getsockname()[1])
