@@ -42,24 +42,36 @@ TOKEN = "bench-token-0123456789abcdef"
 
 
 # ---------------------------------------------------------------------------------- load
-def _http_load(url: str, rate_hz: float, stop_at: float, results: Any) -> None:
+def _http_load(url: str, rate_hz: float, stop_at: float, results: Any, workers: int = 8) -> None:
+    """``rate_hz`` GET /v1/status in all, from ``workers`` paced threads (a slow answer does not cut the rate)."""
     import httpx
 
-    latencies, errors = [], 0
-    period = 1.0 / rate_hz
-    next_s = time.monotonic()
-    with httpx.Client(headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5.0) as client:
-        while time.monotonic() < stop_at:
-            start = time.perf_counter()
-            try:
-                if client.get(f"{url}/v1/status").status_code != 200:
-                    errors += 1
-            except httpx.HTTPError:
-                errors += 1
-            latencies.append(time.perf_counter() - start)
-            next_s += period
-            time.sleep(max(0.0, next_s - time.monotonic()))
-    results.put((latencies, errors))
+    latencies: list[float] = []
+    errors = [0]
+    lock = threading.Lock()
+
+    def worker(offset_s: float) -> None:
+        period = workers / rate_hz
+        next_s = time.monotonic() + offset_s
+        with httpx.Client(headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5.0) as client:
+            while time.monotonic() < stop_at:
+                time.sleep(max(0.0, next_s - time.monotonic()))
+                start = time.perf_counter()
+                try:
+                    ok = client.get(f"{url}/v1/status").status_code == 200
+                except httpx.HTTPError:
+                    ok = False
+                with lock:
+                    latencies.append(time.perf_counter() - start)
+                    errors[0] += not ok
+                next_s = max(next_s + period, time.monotonic() - period)  # no burst after a stall
+
+    threads = [threading.Thread(target=worker, args=(i / rate_hz,)) for i in range(workers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    results.put((latencies, errors[0]))
 
 
 def _burn(stop_at: float) -> None:
@@ -127,6 +139,14 @@ def run_cell_phases(args: argparse.Namespace, config: CellConfig) -> dict[str, A
     def before_start(cell: Cell) -> None:
         ports = sim.start()
         cell.add_part(sim)
+        options.robot_label = f"simulated UR10e, RTDE {ports['host']}:{ports['rtde']}"
+        if args.sim_priority > 0:  # the simulator stands in for the robot's own controller hardware: its clock
+            try:
+                for tid in os.listdir(f"/proc/{sim.pid}/task"):  # every thread: the controller runs in one
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(args.sim_priority))
+                results["sim_priority"] = f"SCHED_FIFO {args.sim_priority}"
+            except OSError as exc:
+                results["sim_priority"] = f"normal (SCHED_FIFO refused: {exc})"
         robot = dataclasses.replace(config.robot, host=ports["host"], rtde_port=ports["rtde"],
                                     dashboard_port=ports["dashboard"], script_port=ports["secondary"])  # fmt: skip
         options.config = dataclasses.replace(config, robot=robot)
@@ -241,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds before the idle phase")
     parser.add_argument("--http-rate", type=float, default=200.0, help="GET /v1/status per second in phase (b)")
     parser.add_argument("--burners", type=int, default=1, help="CPU-spinning processes in phase (b)")
+    parser.add_argument("--sim-priority", type=int, default=40,
+                        help="SCHED_FIFO priority of the simulator process, below the loop's (0: normal)")  # fmt: skip
     parser.add_argument("--virtual", type=float, default=60.0, help="virtual seconds for the in-process speed")
     parser.add_argument("--skip-cell", action="store_true", help="only the in-process speed")
     parser.add_argument("--verbose", action="store_true", help="show the cell's own output")
@@ -252,17 +274,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"benchmarks/loop.py on {os.cpu_count()} cores ({os.uname().nodename}); phases of {args.seconds:g} s")
     if not args.skip_cell:
         res = run_cell_phases(args, config)
-        if "error" in res:
-            print(f"cell benchmark failed: {res['error']} (exit status {res.get('exit_status')})")
+        if "error" in res or res.get("exit_status") != 0:
+            print(f"cell benchmark failed: {res.get('error', 'a part of the cell died')} (exit status "
+                  f"{res.get('exit_status')}; run with --verbose to see the cell's output)")  # fmt: skip
             return 1
-        print(f"loop against `cellctl sim` over loopback RTDE, 500 Hz; real-time: {res.get('realtime')}")
+        print(f"loop against `cellctl sim` over loopback RTDE, 500 Hz; loop real-time: {res.get('realtime')}; "
+              f"simulator: {res.get('sim_priority', 'normal')}")  # fmt: skip
         print("phase      ticks  per p50  per p99 p99.9 us  per max  cmp p50  cmp p99 overruns  missed moving")
         print("                       (µs)     (µs)              (µs)     (µs)     (µs)")
         print(_row("idle", res.get("idle", {})))
         print(_row("loaded", res.get("loaded", {})))
         http = res.get("http", {})
-        print(f"load: {args.http_rate:g} req/s GET /v1/status + {args.burners} CPU burner(s): {http.get('requests')} "
-              f"requests, {http.get('errors')} errors, latency p50 {http.get('p50_ms', math.nan):.1f} ms, "
+        achieved = http.get("requests", 0) / (args.seconds + 1.0)  # the load ran 1 s longer than the phase
+        print(f"load: {args.http_rate:g} req/s GET /v1/status asked, {achieved:.0f} req/s achieved, + {args.burners} "
+              f"CPU burner(s): {http.get('errors')} errors, latency p50 {http.get('p50_ms', math.nan):.1f} ms, "
               f"p99 {http.get('p99_ms', math.nan):.1f} ms")  # fmt: skip
         if res.get("telemetry_rows_lost"):
             print(f"(telemetry rows lost by the recorder: {res['telemetry_rows_lost']})")

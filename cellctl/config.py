@@ -147,6 +147,33 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PredictorConfig:
     enabled: bool = _f(True, "run the predictive simulator")
+    t_sim_s: float = _f(0.002, "virtual step of the forecast; the LP's acceleration rows use it too", lo=0.0005, hi=0.05)
+    relative_threshold: float = _f(0.2, "warn when T_virt / T_rem exceeds 1 + this ...", lo=0.0, hi=10.0)
+    min_loss_s: float = _f(1.0, "... and T_virt - T_rem exceeds this many seconds", lo=0.0, hi=600.0)
+    check: str = _f("projected", "when to test the threshold: as soon as the loss is certain, or on elapsed T_virt",
+                    choices=("projected", "elapsed"))
+    horizon_s: float = _f(30.0, "most virtual seconds one forecast pass looks ahead", lo=0.1, hi=3600.0)
+    max_lead_s: float = _f(15.0, "a slowdown further ahead than this is not announced yet (a re-check will)",
+                           lo=0.0, hi=3600.0)
+    min_lead_s: float = _f(1.0, "a warning with less lead than this is sent but flagged late", lo=0.0, hi=60.0)
+    slowdown_alpha: float = _f(0.9, "α below which the virtual robot counts as slowed (when/where)", lo=0.0, hi=1.0)
+    human_model: str = _f("stationary", "how the predicted person moves",
+                          choices=("stationary", "constant_velocity"))
+    cv_horizon_s: float = _f(1.0, "constant velocity: extrapolate this long, then hold", lo=0.0, hi=10.0)
+    cv_max_speed_m_s: float = _f(1.6, "constant velocity: speed bound of each body part", lo=0.0, hi=5.0)
+    human_rate_hz: float = _f(50.0, "predicted person re-sampled at this rate (held between, like a tracker)",
+                              lo=1.0, hi=2000.0)
+    recheck_rate_hz: float = _f(2.0, "re-forecasts per second from the current state until warned or done",
+                                lo=0.01, hi=100.0)
+    grid_step_s: float = _f(0.02, "tabulation step in s (nominal seconds) of the per-trajectory table",
+                            lo=0.001, hi=0.5)
+    cutoff: bool = _f(True, "exact skips (free cruise, fixed points); false evaluates every step")
+    wait_motion_m: float = _f(0.15, "predicted motion before the slowdown above which the advice is 'wait'",
+                              lo=0.0, hi=5.0)
+    area_radius_m: float = _f(0.45, "a conflict farther than this (xy) from every named area names none",
+                              lo=0.0, hi=10.0)
+    nice: int = _f(10, "niceness added to the predictor process (keeps it behind the loop)", lo=0, hi=19)
+    avoid_loop_cpu: bool = _f(True, "keep the predictor process off the loop's pinned core")
 
 
 @dataclass(frozen=True)
@@ -213,6 +240,9 @@ class GesturesConfig:
     pointing_bias_rad: float = _f(0.05, "1-sigma aiming error of a pointing person (uncertainty floor)", lo=0.0, hi=1.0)
     pointing_filter_frames: int = _f(9, "median filter length of the pointing ray, frames", lo=1, hi=120)
     area_hysteresis_m: float = _f(0.05, "a new area must be this much nearer before the target switches", lo=0.0, hi=1.0)
+    pointing_max_spread_rad: float = _f(
+        0.1, "the area changes only while the ray's spread over the filter is below this", lo=0.0, hi=3.2
+    )
 
 
 @dataclass(frozen=True)
@@ -236,6 +266,66 @@ class TaskConfig:
         {"left": [0.6, 0.45, 0.0], "center": [0.75, 0.0, 0.0], "right": [0.6, -0.45, 0.0]},
         "named hand-over areas on the table: centre (x, y, z) in the base frame",
     )
+    bins: dict[str, list[float]] = _f(
+        {"bin_a": [0.05, 0.8, 0.0], "bin_b": [0.05, -0.8, 0.0], "bin_c": [-0.55, 0.55, 0.0]},
+        "part bins the robot picks from: centre (x, y, z) of the bin's opening, base frame",
+    )
+    parts: dict[str, str] = _f(
+        {"base_plate": "bin_a", "red_brick": "bin_a", "blue_brick": "bin_b", "yellow_brick": "bin_b",
+         "green_brick": "bin_c", "window": "bin_c", "door": "bin_b", "roof": "bin_a"},
+        "part name -> the bin it is kept in",
+    )  # fmt: skip
+    sequence: list[str] = _f(
+        ["base_plate", "red_brick", "blue_brick", "yellow_brick", "green_brick", "window", "door", "roof"],
+        "assembly order: the parts the robot fetches, one after the other",
+    )
+    approach_height_m: float = _f(0.20, "tool tip above a bin or area at the approach pose", lo=0.02, hi=1.0)
+    place_height_m: float = _f(0.04, "tool tip above the table (or bin opening) when it grasps or places", lo=0.0,
+                               hi=0.5)
+    tool_down: bool = _f(True, "grasp and place poses point the tool straight down (-z of the base)")
+    poses_rad: dict[str, list[float]] = _f(
+        {}, "joint poses that replace the computed ones: '<bin or area>.above' / '<bin or area>.at' -> 6 angles"
+    )
+    home_pose: str = _f("home", "loop.poses_rad entry the robot starts from and returns to")
+    grasp_s: float = _f(1.0, "dwell at a bin to grasp the part", lo=0.0, hi=60.0)
+    place_s: float = _f(1.0, "dwell at an area to put the part down", lo=0.0, hi=60.0)
+    dialogue: bool = _f(True, "robot-initiated dialogue: predictor warnings, missing parts, hand-over timeouts")
+    handover_timeout_s: float = _f(8.0, "holding a part without a target area this long -> 'Where shall I put it?'",
+                                   lo=0.5, hi=600.0)
+    blocked_prompt_s: float = _f(5.0, "held by safety this long inside a motion -> 'shall I re-plan?'", lo=0.5,
+                                 hi=600.0)
+    blocked_alpha: float = _f(0.1, "a motion counts as held by safety while alpha is below this", lo=0.0, hi=1.0)
+    missing_expires_s: float = _f(120.0, "life of the 'part missing' prompt", lo=1.0, hi=600.0)
+    prompt_expires_s: float = _f(20.0, "life of the task's other prompts", lo=1.0, hi=600.0)
+    replan_clearance_m: float = _f(0.45, "re-planned paths keep robot and predicted person capsules this far apart",
+                                   lo=0.0, hi=3.0)
+    replan_step_rad: float = _f(0.02, "a re-planned path is checked at this joint step (largest joint)", lo=0.001,
+                                hi=0.5)
+    replan_samples: int = _f(96, "random via-point candidates per blocked leg (besides the fixed set)", lo=0,
+                             hi=10_000)
+    replan_horizon_s: float = _f(1.0, "predicted person: constant velocity for this long, then held", lo=0.0,
+                                 hi=10.0)
+    replan_max_speed_m_s: float = _f(1.6, "predicted person: speed bound of each body part", lo=0.0, hi=5.0)
+    replan_seed: int = _f(0, "seed of the re-planner's random via-points (deterministic plans)", lo=0, hi=2**31 - 1)
+    clear_check_s: float = _f(0.5, "while waiting for a blocked path to clear, re-check it this often", lo=0.01,
+                              hi=60.0)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    participants: int = _f(12, "simulated participants; each does the task once per mode", lo=1, hi=1000)
+    seed: int = _f(0, "seed of the participants' parameters, their choices and the mode order", lo=0, hi=2**31 - 1)
+    control_period_s: float = _f(0.01, "control period of the virtual-time runs (also ssm.t_ctrl_s there)",
+                                 lo=0.0005, hi=0.05)
+    alpha_down: float = _f(0.1, "downtime: the robot has a motion to do but alpha is below this (or it is held)",
+                           lo=0.0, hi=1.0)
+    missing_probability: float = _f(0.1, "chance that a part is missing from its bin (same draws in both modes)",
+                                    lo=0.0, hi=1.0)
+    step_s: float = _f(0.05, "period of the non-loop work: operator, dialogue, fusion, task, predictor", lo=0.002,
+                       hi=0.5)
+    max_run_s: float = _f(900.0, "a run still unfinished after this much virtual time is aborted and marked",
+                          lo=10.0, hi=36_000.0)
+    jobs: int = _f(2, "worker processes (runs in parallel)", lo=1, hi=64)
 
 
 @dataclass(frozen=True)
@@ -251,6 +341,7 @@ class CellConfig:
     gestures: GesturesConfig = field(default_factory=GesturesConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
     def digest(self) -> str:
         """SHA-256 of the effective configuration (for traces and logs)."""

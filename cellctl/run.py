@@ -98,6 +98,8 @@ def options_from_args(args: argparse.Namespace) -> RunOptions:
     if args.robot and args.backend != "ur":
         raise ValueError("--robot needs --backend ur (the in-process simulator has no address)")
     if args.feed_port is not None:
+        if not 0 <= args.feed_port <= 65535:
+            raise ValueError(f"--feed-port must be 0..65535 (0: any free port), got {args.feed_port}")
         config = _replace(config, "human", feed_port=args.feed_port)
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be positive, got {args.duration}")
@@ -179,7 +181,7 @@ class Cell:
 
     # -- start ---------------------------------------------------------------------------------
     def start(self) -> None:
-        """Bind the web port, start the loop (the robot connects), the web process, the feed relay."""
+        """Bind the web port, then start the feed relay, the web process and the loop (the robot connects)."""
         from cellctl.channels import Channel
         from cellctl.loop import LoopProcess
         from cellctl.web_process import CellInfo, WebChannels, WebProcess
@@ -301,13 +303,17 @@ class Cell:
             self._cycler.enabled = False
         self.loop.send(LoopCommand("stop", time.monotonic(), source="supervisor", detail="shutdown"))
         reader = self.loop.reader()
+        sent_at_tick = reader.head  # tick `head` may have polled the mailbox before the send; the next one has not
         rest = self.config.loop.rest_speed_rad_s
         deadline = time.monotonic() + timeout_s
         row = None
         while time.monotonic() < deadline and self.loop.is_alive():
             self._handle_events()
             row = reader.latest()
-            if row is not None and row["state"] in ("idle", "fault") and _max_abs(row["qd"]) < max(rest, 0.01):
+            if row is None or (row["tick"] or 0) <= sent_at_tick:
+                time.sleep(0.005)
+                continue
+            if row["state"] in ("idle", "fault") and _max_abs(row["qd"]) < max(rest, 0.01):
                 return f"robot stopped (state {row['state']}, max |qd| {_max_abs(row['qd']):.4f} rad/s)"
             time.sleep(0.01)
         if row is None:

@@ -150,6 +150,8 @@ class SimArm:
         self._q_max = tuple(float(x) for x in self.limits.q_max_rad)
         self._qd_max = tuple(float(x) + self.options.qd_tolerance_rad_s for x in self.limits.qd_max_rad_s)
         self._half_inv_stop_decel = 0.5 / self.options.protective_stop_decel_rad_s2
+        # the tightest limits over all joints, for a quick "all inside" test
+        self._qd_max_min, self._q_min_max, self._q_max_min = min(self._qd_max), max(self._q_min), min(self._q_max)
         q0 = np.zeros(N_JOINTS) if q0_rad is None else np.asarray(q0_rad, dtype=float).copy()
         if q0.shape != (N_JOINTS,) or not np.all(np.isfinite(q0)):
             raise ValueError(f"q0_rad must be 6 finite joint positions, got {q0_rad!r}")
@@ -278,9 +280,10 @@ class SimArm:
         self._cache.clear()
         self._run_pending()
         if self.runtime_state == RuntimeState.PLAYING:
-            self._check_watchdogs()
-        if self.runtime_state == RuntimeState.PLAYING and self.program is not None:
-            self.program.cycle(self)
+            if self.watchdogs:
+                self._check_watchdogs()
+            if self.runtime_state == RuntimeState.PLAYING and self.program is not None:
+                self.program.cycle(self)
         self._move(dt)
         if self.emergency_stop_pressed and self.robot_mode in POWERED_MODES and self.at_rest:
             self.robot_mode = RobotMode.POWER_OFF
@@ -302,9 +305,15 @@ class SimArm:
         else:
             goal, accel = _ZERO6, self._stop_decel
         q, qd = self._q, self._qd
-        qd_new = _ramp(qd, goal, accel * dt)
+        if goal == qd:  # cruising or at rest: no ramp (the common case, kept cheap)
+            qd_new = qd
+            if not any(qd):
+                self._qdd = _ZERO6
+                return
+        else:
+            qd_new = _ramp(qd, goal, accel * dt)
         h = 0.5 * dt
-        q_new = tuple(x + (v + w) * h for x, v, w in zip(q, qd, qd_new, strict=True))
+        q_new = tuple([x + (v + w) * h for x, v, w in zip(q, qd, qd_new, strict=True)])
         violation = self._violation(q_new, qd_new)
         if violation:
             self.protective_stop(violation)
@@ -315,8 +324,11 @@ class SimArm:
             if any(x < lo[j] or x > hi[j] for j, x in enumerate(q_new)):
                 qd_new = tuple(0.0 if not lo[j] <= x <= hi[j] else qd_new[j] for j, x in enumerate(q_new))
                 q_new = tuple(min(max(x, lo[j]), hi[j]) for j, x in enumerate(q_new))
-        inv_dt = 1.0 / dt
-        self._qdd = tuple((w - v) * inv_dt for v, w in zip(qd, qd_new, strict=True))
+        if qd_new is qd:
+            self._qdd = _ZERO6
+        else:
+            inv_dt = 1.0 / dt
+            self._qdd = tuple([(w - v) * inv_dt for v, w in zip(qd, qd_new, strict=True)])
         self._q, self._qd = q_new, qd_new
 
     def _violation(self, q_next: tuple[float, ...], qd_new: tuple[float, ...]) -> str:
@@ -329,20 +341,25 @@ class SimArm:
         if self.safety_mode != SafetyMode.NORMAL and self.safety_mode != SafetyMode.REDUCED:
             return ""
         k = self._half_inv_stop_decel
+        q_stop = [x + v * abs(v) * k for x, v in zip(q_next, qd_new, strict=True)]
+        if (
+            max(map(abs, qd_new)) <= self._qd_max_min
+            and min(q_stop) >= self._q_min_max
+            and max(q_stop) <= self._q_max_min
+        ):
+            return ""  # well inside every limit: the per-joint check below is not needed
         for j in range(N_JOINTS):
-            v = qd_new[j]
-            speed = abs(v)
+            speed = abs(qd_new[j])
             if speed > self._qd_max[j]:
                 return f"joint {j} speed limit: {speed:.3f} rad/s exceeds {self.limits.qd_max_rad_s[j]:.3f} rad/s"
-            q_stop = q_next[j] + v * speed * k
-            if q_stop < self._q_min[j] or q_stop > self._q_max[j]:
-                return f"joint {j} position limit: the arm would stop at {q_stop:.3f} rad, beyond the limit"
+            if q_stop[j] < self._q_min[j] or q_stop[j] > self._q_max[j]:
+                return f"joint {j} position limit: the arm would stop at {q_stop[j]:.3f} rad, beyond the limit"
         return ""
 
     # ------------------------------------------------------------------ motion commands (from a program)
     def speedj(self, qd_rad_s: np.ndarray, accel_rad_s2: float) -> None:
         """URScript ``speedj``: ramp to ``qd`` at leading-axis acceleration ``a`` and keep that speed."""
-        goal = tuple(float(v) for v in qd_rad_s)
+        goal = tuple(map(float, qd_rad_s))
         if len(goal) != N_JOINTS or not all(map(math.isfinite, goal)) or not math.isfinite(accel_rad_s2):
             self.stopj(self.options.protective_stop_decel_rad_s2)
             self.log("program", "speedj with a bad argument: stopping")
@@ -474,19 +491,25 @@ class SimArm:
         """Stop the program: the arm decelerates with the program's stop; watchdogs are removed."""
         if self.runtime_state == RuntimeState.STOPPED:
             return
-        decel = self.program.stop_decel_rad_s2 if self.program is not None else self._stop_decel
         self.runtime_state = RuntimeState.STOPPED
         self.watchdogs = []
-        self._stop_with(decel)
+        self._stop_with(self._program_stop_decel())
         self.log("program", f"program {self.program_name!r} stopped: {reason}")
 
     def pause_program(self, reason: str) -> None:
+        """Pause the program (watchdog "pause", Dashboard ``pause``, protective stop)."""
         if self.runtime_state != RuntimeState.PLAYING:
             return
-        decel = self.program.stop_decel_rad_s2 if self.program is not None else self._stop_decel
         self.runtime_state = RuntimeState.PAUSED
-        self._stop_with(max(decel, self._stop_decel) if self.safety_mode != SafetyMode.NORMAL else decel)
+        self._stop_with(self._program_stop_decel())
         self.log("program", f"program {self.program_name!r} paused: {reason}")
+
+    def _program_stop_decel(self) -> float:
+        """The program's stop deceleration; a safety stop already under way is never made gentler."""
+        decel = self.program.stop_decel_rad_s2 if self.program is not None else self._stop_decel
+        if self.safety_mode not in (SafetyMode.NORMAL, SafetyMode.REDUCED):
+            decel = max(decel, self._stop_decel)
+        return decel
 
     def resume_program(self) -> str:
         """Dashboard ``play`` on a paused program; returns '' or why not."""

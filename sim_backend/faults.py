@@ -39,8 +39,9 @@ class FaultError(ValueError):
     """An unknown fault name or a bad fault parameter."""
 
 
-def inject_arm_fault(arm: SimArm, name: str, **params: Any) -> None:
+def inject_arm_fault(arm: SimArm, fault: str, /, **params: Any) -> None:
     """Apply one controller fault to ``arm`` (see :data:`ARM_FAULTS`)."""
+    name = fault
     if name == "protective_stop":
         arm.protective_stop(str(params.get("reason", "protective stop injected by a test")))
     elif name == "emergency_stop":

@@ -168,7 +168,7 @@ class InProcessBackend:
         self.closed = True
 
     # ------------------------------------------------------------------ faults
-    def inject(self, fault: str, **params: Any) -> None:
+    def inject(self, fault: str, /, **params: Any) -> None:
         """Inject a fault: any of :data:`sim_backend.faults.ARM_FAULTS`, or ``link_drop``
         (``duration_s``, default 0.1 s) or ``delay_packets`` (``delay_s``; 0 clears it)."""
         if fault in ARM_FAULTS:

@@ -108,6 +108,7 @@ class Reactor:
         self._listeners: list[_Listener] = []
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
+        self._closed = False
         self.thread_ident: int | None = None
         # statistics
         self.cycles = 0
@@ -180,7 +181,10 @@ class Reactor:
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop the thread and close every socket."""
+        """Stop the thread and close every socket (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
         self._stopping.set()
         self._waker.wake()
         if self._thread is not None and threading.get_ident() != self.thread_ident:

@@ -8,9 +8,9 @@ needs a valid output recipe; PAUSE is always answered; exactly one reply per set
 
 Output runs on the controller's own clock: every ``floor(500 / frequency)`` cycles (the CB3
 rate, 125 Hz, for protocol v1 and for a reported major version below 5). Packages are never
-queued behind a slow reader: when the send buffer holds more than ``send_buffer_bytes`` the
-cycle's package is skipped (and counted); a client that takes nothing for ``stall_timeout_s``
-is dropped. A protocol violation (lost framing, an oversized, short or malformed package) gets
+queued behind a slow reader: when the kernel's send buffer is full (and our own holds more than
+``send_buffer_bytes``), the cycle's package is skipped and counted; a client that takes nothing
+for ``stall_timeout_s`` is dropped. A protocol violation (lost framing, an oversized, short or malformed package) gets
 an ERROR text message, then the connection is closed; the other clients are not affected.
 Unknown package types and data for an unknown input recipe are ignored and logged.
 """
@@ -44,7 +44,9 @@ class RtdeOptions:
     """RTDE server parameters."""
 
     controller_version: tuple[int, int, int, int] = (5, 17, 0, 0)  # ≥ 5.11: every standard field exists
-    send_buffer_bytes: int = 64 * 1024  # our buffer beyond the kernel's; more → skip the cycle's package
+    # our own buffer beyond the kernel's: with more pending, the cycle's package is skipped (0: skip
+    # whenever the kernel buffer is full, so a client only ever gets the newest state)
+    send_buffer_bytes: int = 0
     stall_timeout_s: float = 10.0  # a client that takes nothing this long is dropped (rtde.md §6: < 11 s)
     max_package_size: int = 4096  # larger size fields are a protocol error (setup lists are ≤ 2048 B)
     socket_send_buffer_bytes: int | None = None  # SO_SNDBUF for client sockets (None: the OS default)
@@ -218,7 +220,7 @@ class RtdeConnection:
 
     def send_state(self, data: bytes, now_s: float) -> None:
         """A state package: skipped (never queued) when the buffer is over its bound."""
-        if len(self.out) > self.service.options.send_buffer_bytes:
+        if self.out and len(self.out) >= self.service.options.send_buffer_bytes:
             self.packages_skipped += 1
             return
         self.out += data

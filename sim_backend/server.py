@@ -149,7 +149,7 @@ class SimServer:
         """Run ``fn(arm)`` on the controller thread between two cycles and return its result."""
         return self.reactor.call(lambda: fn(self.arm)).result(timeout_s)
 
-    def inject(self, fault: str, **params: Any) -> None:
+    def inject(self, fault: str, /, **params: Any) -> None:
         """Inject a fault (:data:`sim_backend.faults.FAULTS`), from any thread.
 
         Link faults: ``link_drop`` (``refuse_s``: also refuse new RTDE and script connections),

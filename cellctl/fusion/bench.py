@@ -74,7 +74,7 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
         service.step(t + close_after_s)  # the window closes: encode, MLP, grammar, on_fused
         if i >= 50:
             samples.append(time.perf_counter_ns() - t0)
-    results = [("fusion: window close -> FusedCommand (FusionService.step)", *_stats_ms(samples))]
+    results = [("window close -> FusedCommand (FusionService.step)", *_stats_ms(samples))]
 
     windows_list = []
     tm = TimeManager(config.window_s, classifier.slots_per_channel)
@@ -83,10 +83,10 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
             tm.add(item)
         windows_list.extend(tm.poll(i * period_s + config.window_s))
     tensors = [w.tensor for w in windows_list]
-    results.append(("fusion: MLP forward + softmax (1 window)", *_time(lambda i: classifier.predict_proba(
+    results.append(("MLP forward + softmax (1 window)", *_time(lambda i: classifier.predict_proba(
         tensors[i % len(tensors)]), windows)))  # fmt: skip
     probs = [classifier.predict_proba(t) for t in tensors]
-    results.append(("fusion: grammar check + arguments (decide)", *_time(lambda i: decide(
+    results.append(("grammar check + arguments (decide)", *_time(lambda i: decide(
         windows_list[i % len(windows_list)], probs[i % len(probs)], service.rules), windows)))  # fmt: skip
 
     def close_one(i: int) -> None:
@@ -95,5 +95,5 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
             manager.add(item)
         manager.poll(config.window_s)
 
-    results.append(("fusion: time manager add + close + encode", *_time(close_one, windows)))
+    results.append(("time manager add + close + encode", *_time(close_one, windows)))
     return results

@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     train.add_argument("--momentum", type=float, default=0.9, help="SGD momentum (the paper names none; 0 = plain)")
     train.add_argument("--batch-size", type=int, default=64, help="batch size (paper: 64)")
     train.add_argument("--samples", type=int, default=8000, help="generated training windows")
+    train.add_argument("--val-samples", type=int, default=2000, help="generated validation windows")
+    train.add_argument("--eval-sequences", type=int, default=4000, help="held-out windows of the final evaluation")
     train.add_argument("--holdout", type=float, default=0.2, help="fraction of undefined combinations held out")
     train.add_argument("--window-s", type=float, default=2.0, help="recognition window of the generated sequences")
     train.add_argument("--every", type=int, default=10, help="print progress every N epochs")
@@ -57,6 +59,7 @@ def _train(args: argparse.Namespace) -> int:
         patience=args.patience,
         max_epochs=args.epochs,
         samples=args.samples,
+        val_samples=args.val_samples,
         holdout_fraction=args.holdout,
         window_s=args.window_s,
     )
@@ -72,7 +75,7 @@ def _train(args: argparse.Namespace) -> int:
     result = train(settings, progress)
     print(f"stopped after {result.epochs} epochs ({result.stopped_by}); best epoch {result.best_epoch}, "
           f"val loss {result.best_val_loss:.5f}; {result.seconds:.1f} s")  # fmt: skip
-    evaluation = evaluate(result.classifier)
+    evaluation = evaluate(result.classifier, sequences=args.eval_sequences)
     _print_eval(evaluation)
     if evaluation.rows_correct != evaluation.rows_total and not args.force:
         print("not saved: a table row is misclassified (train longer, or --force)", file=sys.stderr)

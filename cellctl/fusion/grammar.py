@@ -105,20 +105,26 @@ def candidates(gesture_ids: Iterable[int], voice_ids: Iterable[int]) -> tuple[Fu
     """Defined commands an undefined window may have meant, most specific first.
 
     Every table row whose gesture and voice are each either absent or one of the window's inputs
-    (so dropping inputs, never inventing one), plus the deictic reading of PUT_OBJECT_IN_AREA
-    (voice 3, never in the table) when a point-at is present. EMPTY_COMMAND and a bare POINT_AT do
-    nothing and are never offered. Rows that use both channels come first.
+    (dropping inputs), plus two readings of place requests that lack their other half: voice 3
+    (PUT_OBJECT_IN_AREA, never in the table) is "there" with a point-at and a named area still
+    to be given without one; voice 5 ("there") without a point-at offers row 3, whose missing
+    pointing target is then asked for. EMPTY_COMMAND and a bare POINT_AT do nothing and are never
+    offered. Rows that use both channels come first.
     """
     gestures = set(distinct_nonzero(gesture_ids)) | {0}
     voices = set(distinct_nonzero(voice_ids))
+    pointing = GestureId.POINT_AT in gestures
     if VoiceId.PUT_OBJECT_IN_AREA in voices:
         voices.discard(VoiceId.PUT_OBJECT_IN_AREA)
-        pointing = GestureId.POINT_AT in gestures
         voices.add(VoiceId.PUT_OBJECT_IN_AREA_GESTURE if pointing else VoiceId.PUT_OBJECT_IN_GIVEN_AREA)
+    if VoiceId.PUT_OBJECT_IN_AREA_GESTURE in voices and not pointing:
+        gestures.add(GestureId.POINT_AT)
     voices.add(0)
     found: list[tuple[int, int, FusedId]] = []
     for (g, v), command in GRAMMAR.items():
         if g in gestures and v in voices and command not in (FusedId.EMPTY_COMMAND, FusedId.POINT_AT):
+            if g == GestureId.POINT_AT and not pointing and v != VoiceId.PUT_OBJECT_IN_AREA_GESTURE:
+                continue  # the point-at was only assumed for "there"
             both = int(g != 0) + int(v != 0)
             found.append((-both, list(GRAMMAR).index((g, v)), command))
     return tuple(command for *_k, command in sorted(found))

@@ -19,9 +19,10 @@ command, which the voice API sends back as a ``VoiceInput(source="prompt-answer"
 question is pending (``fusion.clarify_expires_s``) such an answer is fused at once with the inputs
 that made the question (e.g. the point-at gesture and its area) instead of opening a new window.
 
-STOP and PAUSE gestures take a fast path (reference/fusion.md R11): they are decided and sent the
-moment they arrive; the window they are part of still closes and is logged, and sends them again
-only if the window means something else that is defined.
+STOP and PAUSE gestures take a fast path (reference/fusion.md R11): they are decided (alone) and
+sent the moment they arrive, once per window (a repeat in the same window is not sent again). The
+window they are part of still closes and is decided as usual; when it comes to that same STOP or
+PAUSE it is logged but not sent a second time.
 """
 
 from __future__ import annotations
@@ -231,6 +232,10 @@ class FusionService:
 
     def _fast(self, gesture: GestureEvent, now: float) -> list[Decision]:
         """Decide a STOP / PAUSE alone at once; anything short of a command waits for the window."""
+        if any(sent.gesture == gesture.gesture for sent in self._fast_sent.values()):
+            self._fast_sent[id(gesture)] = gesture
+            self.stats["fast_path_repeat"] += 1  # a repeat within a window means the same: sent once
+            return []
         decision = self._classify(self._single_window((gesture,), (), now))
         if decision.kind != COMMAND:
             return []

@@ -8,8 +8,9 @@ at 4e-3 needs far more steps on these ordinal inputs, so momentum 0.9 is the def
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -38,6 +39,7 @@ class TrainSettings:
     window_s: float = 2.0
     slots_per_channel: int = 2
     time_limit_s: float | None = None  # stop early after this much wall time (tests)
+    threads: int = 1  # torch threads while training: one is fastest for this tiny MLP, and far faster on a busy CPU
 
 
 @dataclass
@@ -68,9 +70,24 @@ def _training_arrays(s: TrainSettings, split: dataset.Split) -> tuple[np.ndarray
     return x, y, val.x, val.y
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, then restore the process setting."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def train(settings: TrainSettings = TrainSettings(), progress: Progress | None = None) -> TrainResult:  # noqa: B008
     """Train a classifier from scratch; deterministic for a given seed on one machine."""
-    s = settings
+    with torch_threads(settings.threads):
+        return _train(settings, progress)
+
+
+def _train(s: TrainSettings, progress: Progress | None) -> TrainResult:
     start = time.perf_counter()
     torch.manual_seed(s.seed)
     generator = torch.Generator().manual_seed(s.seed)

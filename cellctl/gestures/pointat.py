@@ -19,8 +19,9 @@ Angular uncertainty (1 sigma, rad): the direction noise of each segment is
 0.4 of it); arm and finger combine as independent estimates (inverse variance), and
 ``sigma = sqrt(bias^2 + combined_noise^2 + (half the arm-finger angle)^2)``, where
 ``gestures.pointing_bias_rad`` models how well people aim. :class:`PointAtFilter` adds the
-spread of the ray over its median window (R1) and keeps the chosen area unless another one is nearer
-by ``gestures.area_hysteresis_m``.
+spread of the ray over its median window (R1); it changes the chosen area only while the ray holds
+still (spread at most ``gestures.pointing_max_spread_rad``: not while the arm sweeps up or down)
+and only to an area nearer by ``gestures.area_hysteresis_m``.
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ class PointAtSettings:
     visibility_threshold: float = 0.5
     landmark_noise_m: float = 0.01
     pointing_bias_rad: float = 0.05
-    filter_frames: int = 5
+    filter_frames: int = 9
     area_hysteresis_m: float = 0.05
+    max_spread_rad: float = 0.1
 
     @classmethod
     def from_config(cls, config: CellConfig) -> PointAtSettings:
@@ -83,6 +85,7 @@ class PointAtSettings:
             pointing_bias_rad=g.pointing_bias_rad,
             filter_frames=g.pointing_filter_frames,
             area_hysteresis_m=g.area_hysteresis_m,
+            max_spread_rad=g.pointing_max_spread_rad,
         )
 
 
@@ -102,11 +105,12 @@ class PointAtResult:
     """Where a ray meets the table and which area that is; ``reason`` is "hit" or why there is no area."""
 
     area: str | None
-    reason: str  # "hit" | "no-arm" | "parallel" | "away" | "too-far" | "no-area"
+    reason: str  # "hit" | "no-arm" | "parallel" | "away" | "too-far" | "no-area" | "unsteady"
     hit_in_base_m: tuple[float, float, float] | None = None
     distance_to_area_m: float | None = None
     uncertainty_rad: float | None = None
     ray: PointingRay | None = None
+    steady: bool = True  # filtered results: the ray has held still over the filter window
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -266,12 +270,15 @@ class PointAtFilter:
         filtered = PointingRay(tuple(map(float, origin)), tuple(map(float, direction)), sigma, ray.side,
                                any(r.used_finger for r in self._rays))
         result = resolve_ray(filtered, self.settings)
-        self._area = self._hysteresis(result)
-        if result.area != self._area:
-            dist = (float(np.linalg.norm(np.array(result.hit_in_base_m) - self.settings.areas[self._area]))
-                    if self._area is not None and result.hit_in_base_m is not None else None)
-            result = PointAtResult(self._area, "hit" if self._area else result.reason, result.hit_in_base_m, dist,
-                                   result.uncertainty_rad, result.ray)
+        steady = len(self._rays) >= min(3, self._rays.maxlen or 1) and spread <= self.settings.max_spread_rad
+        if steady:
+            self._area = self._hysteresis(result)
+        area = self._area
+        if area != result.area or not steady:
+            dist = (float(np.linalg.norm(np.array(result.hit_in_base_m) - self.settings.areas[area]))
+                    if area is not None and result.hit_in_base_m is not None else None)
+            reason = "hit" if area else ("unsteady" if not steady else result.reason)
+            result = PointAtResult(area, reason, result.hit_in_base_m, dist, result.uncertainty_rad, result.ray, steady)
         self.result = result
         return result
 

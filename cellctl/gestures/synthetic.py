@@ -233,8 +233,8 @@ def _stop_pose(state: np.ndarray, side: int, person: Person, rng: np.random.Gene
         flex = rng.uniform(0.0, 0.5)
         u, f = direction(el, az), direction(el + flex, 0.8 * az)
         variant = "arm_out"
-    else:  # hand raised in front of the shoulder
-        el, az = rng.uniform(-0.6, -0.2), s * rng.uniform(0.0, 0.4)
+    else:  # hand raised in front of the shoulder (a wave, NO_GESTURE, is off to the side and moving)
+        el, az = rng.uniform(-0.7, -0.3), s * rng.uniform(-0.1, 0.25)
         u, f = direction(el, az), direction(rng.uniform(0.9, 1.35), az)
         variant = "hand_up"
     tilt = rng.uniform(-0.1, 0.5)
@@ -365,8 +365,8 @@ def _idle_timeline(keys: _Keys, variant: str, side: int, person: Person, table_h
             keys.to(rng.uniform(0.25, 0.6) if k else transition(), st)
         keys.to(transition(), _varied(rest, rng, person))
     elif variant == "wave":
-        el_u, az_u = rng.uniform(-0.3, 0.2), s * rng.uniform(0.5, 1.0)
-        az_f0 = s * rng.uniform(0.3, 0.8)
+        el_u, az_u = rng.uniform(-0.1, 0.3), s * rng.uniform(0.7, 1.2)
+        az_f0 = s * rng.uniform(0.4, 0.9)
         for k in range(int(rng.integers(4, 10))):
             st = rest.copy()
             f = direction(rng.uniform(1.1, 1.4), az_f0 + s * 0.3 * (1 if k % 2 else -1))

@@ -243,7 +243,7 @@ class Kinematics:
         oMi = self._data.oMi
         poses = self._poses
         poses[1:] = [oMi[i].homogeneous for i in range(1, 7)]
-        ends = (poses[self._end_bodies] @ self._ends_local_h)[:, :3, 0]  # (2n, 3), fresh array
+        ends = (poses[self._end_bodies, :3] @ self._ends_local_h).reshape(-1, 3)  # (2n, 3), fresh, contiguous
         n = self._n_caps
         world_jac = self._data.J  # spatial Jacobian at the world origin, WORLD frame
         return CapsuleState(

@@ -133,6 +133,11 @@ class JointPath:
         segments = [_Segment(wp[i], wp[i + 1], v_max, a_max, j_max) for i in range(len(wp) - 1)]
         return cls(wp, segments)
 
+    @property
+    def waypoint_s(self) -> tuple[float, ...]:
+        """The ``s`` at which the path is at each (merged) waypoint, at rest."""
+        return tuple(self._starts)
+
     def _locate(self, s: float) -> tuple[int, float]:
         s = min(max(float(s), 0.0), self.duration_s)
         k = min(bisect.bisect_right(self._starts, s) - 1, len(self._segments) - 1)
@@ -165,8 +170,9 @@ class JointPath:
     def nearest_s(self, q_rad, s_hint: float | None = None) -> float:
         """The ``s`` whose ``q(s)`` is nearest to ``q_rad`` (Euclidean in joint space).
 
-        With ``s_hint`` only the hint's segment and its neighbours are searched, so a path that
-        passes the same configuration twice projects to the pass the robot is on.
+        With ``s_hint`` only the hint's segment and its neighbours are searched, and among equally
+        near points the one nearest the hint wins, so a path that passes the same configuration twice
+        projects to the pass the robot is on. Without a hint the earliest nearest point is returned.
         """
         q = np.asarray(q_rad, dtype=float)
         if not self._segments:
@@ -176,8 +182,16 @@ class JointPath:
         else:
             k, _ = self._locate(s_hint)
             candidates = range(max(0, k - 1), min(len(self._segments), k + 2))
-        best = min(candidates, key=lambda i: self._segments[i].project(q)[0])
-        seg = self._segments[best]
-        _, u = seg.project(q)
-        t = 0.0 if u <= 0.0 else seg.duration if u >= 1.0 else seg.time_of(u)
-        return self._starts[best] + t
+        projections = {i: self._segments[i].project(q) for i in candidates}
+        best_dist = min(dist for dist, _ in projections.values())
+        hint = 0.0 if s_hint is None else float(s_hint)
+        best_s = None
+        for i, (dist, u) in projections.items():
+            if dist > best_dist + 1e-9:
+                continue
+            seg = self._segments[i]
+            t = 0.0 if u <= 0.0 else seg.duration if u >= 1.0 else seg.time_of(u)
+            s_i = self._starts[i] + t
+            if best_s is None or (s_hint is not None and abs(s_i - hint) < abs(best_s - hint)):
+                best_s = s_i
+        return best_s

@@ -7,7 +7,7 @@ configuration and never replaces it (reference/safety.md §0). No I/O, no clock.
 from cellctl.safety.geometry import PairGeometry, capsule_pairs, closest_points_segments
 from cellctl.safety.human import HumanRules, HumanState, check_human
 from cellctl.safety.lp import PiqpLp, solve_closed_form, solve_piqp
-from cellctl.safety.scaling import LIMITED_BY, SafetyScaler, ScalingResult
+from cellctl.safety.scaling import LIMITED_BY, PairRows, SafetyScaler, ScalingResult
 from cellctl.safety.ssm import INSIDE, SsmParams, protective_distance, speed_bound
 
 __all__ = [
@@ -16,6 +16,7 @@ __all__ = [
     "HumanRules",
     "HumanState",
     "PairGeometry",
+    "PairRows",
     "PiqpLp",
     "SafetyScaler",
     "ScalingResult",

@@ -88,15 +88,16 @@ class PairGeometry:
 class HumanSide:
     """The human half of :func:`capsule_pairs`, computed once per human state and reused."""
 
-    __slots__ = ("q0", "d2", "u2", "y_t", "g0", "radius_m")
+    __slots__ = ("q0", "d2", "u2", "y_t", "g0", "radius_m", "n")
 
     def __init__(self, ha_m, hb_m, r_human) -> None:
         self.q0 = np.ascontiguousarray(ha_m, dtype=float)
         self.d2 = np.asarray(hb_m, dtype=float) - self.q0
         self.u2 = _normalized(self.d2, np.einsum("ik,ik->i", self.d2, self.d2))
-        self.y_t = np.ascontiguousarray(np.concatenate((self.d2, self.q0)).T)  # (3, 2H)
+        self.y_t = np.ascontiguousarray(np.concatenate((self.d2, self.q0, self.u2)).T)  # (3, 3H)
         self.g0 = np.einsum("ik,ik->i", self.u2, self.q0)[None, :]  # û2·q0
         self.radius_m = np.asarray(r_human, dtype=float)
+        self.n = self.q0.shape[0]
 
 
 def pair_core(p0: np.ndarray, p1: np.ndarray, side: HumanSide, inv_len_sq: np.ndarray | None = None):
@@ -107,18 +108,23 @@ def pair_core(p0: np.ndarray, p1: np.ndarray, side: HumanSide, inv_len_sq: np.nd
     """
     d1 = p1 - p0
     if inv_len_sq is None:
-        inv_len_sq = 1.0 / np.maximum((d1 @ d1.T).diagonal(), _TINY)
+        inv_len_sq = 1.0 / np.maximum(np.einsum("ik,ik->i", d1, d1), _TINY)
     u1 = d1 * inv_len_sq[:, None]
-    n_h = side.q0.shape[0]
+    n_h = side.n
     n_r = p0.shape[0]
-    m1 = u1 @ side.y_t  # (R, 2H): û1·d2, û1·q0
-    m2 = np.concatenate((d1, p0)) @ side.u2.T  # (2R, H): d1·û2, p0·û2
-    s_q0 = m1[:, n_h:] - (u1 @ p0.T).diagonal()[:, None]
-    lam, mu = _params(m2[:n_r], m1[:, :n_h], s_q0, m2[n_r:] - side.g0)
+    # One product for all dot products: rows û1, d1, p0 against columns d2, q0, û2.
+    m = np.concatenate((u1, d1, p0)) @ side.y_t
+    b_chk = m[:n_r, :n_h]  # û1·d2
+    s_q0 = m[:n_r, n_h : 2 * n_h] - np.einsum("ik,ik->i", u1, p0)[:, None]  # û1·(q0 − p0)
+    b_hat = m[n_r : 2 * n_r, 2 * n_h :]  # d1·û2
+    f_hat = m[2 * n_r :, 2 * n_h :] - side.g0  # û2·(p0 − q0)
+    s0 = ((b_chk * f_hat + s_q0) / np.maximum(1.0 - b_hat * b_chk, _TINY)).clip(0.0, 1.0)
+    mu = (s0 * b_hat + f_hat).clip(0.0, 1.0)
+    lam = (mu * b_chk + s_q0).clip(0.0, 1.0)
     c_robot = p0[:, None, :] + lam[:, :, None] * d1[:, None, :]
     c_human = side.q0 + mu[:, :, None] * side.d2
     diff = c_human - c_robot
-    return lam, mu, c_robot, c_human, diff, np.sqrt((diff[:, :, None, :] @ diff[:, :, :, None])[:, :, 0, 0])
+    return lam, mu, c_robot, c_human, diff, np.sqrt(np.einsum("rhk,rhk->rh", diff, diff))
 
 
 def capsule_pairs(a_m, b_m, r_robot, ha_m, hb_m, r_human) -> PairGeometry:

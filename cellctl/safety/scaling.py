@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cellctl.kinematics import CapsuleState, RobotModel
-from cellctl.safety.geometry import HumanSide, pair_core
+from cellctl.safety.geometry import HumanSide, capsule_pairs, pair_core
 from cellctl.safety.human import HumanRules, HumanState, check_human
 from cellctl.safety.lp import ZERO_ROW_TOL, PiqpLp, closed_form_rows
 from cellctl.safety.ssm import INSIDE, SsmParams, speed_bound
@@ -78,14 +78,34 @@ class ScalingResult:
     reason: str
 
 
+@dataclass(frozen=True)
+class PairRows:
+    """The SSM rows of every robot (R) × human (H) capsule pair, for inspection and auditing.
+
+    ``approach_m_s`` is ``J_ri·d``, the approach speed per unit α; ``v_lim_m_s`` the bound.
+    """
+
+    robot_parts: tuple[str, ...]
+    human_parts: tuple[str, ...]
+    separation_m: np.ndarray
+    approach_m_s: np.ndarray
+    v_lim_m_s: np.ndarray
+    contact: np.ndarray
+    lam: np.ndarray
+    c_robot_m: np.ndarray
+    c_human_m: np.ndarray
+    normal: np.ndarray
+
+
 class _Pairs:
     """Per-evaluation arrays of the R × H pairs (internal)."""
 
-    __slots__ = ("sep", "gap", "lam", "normal", "approach", "v_lim", "human")
+    __slots__ = ("sep", "gap", "lam", "normal", "approach", "v_lim", "human", "v_min")
 
     def __init__(self, sep, gap, lam, normal, approach, v_lim, human) -> None:
         self.sep, self.gap, self.lam, self.normal = sep, gap, lam, normal
         self.approach, self.v_lim, self.human = approach, v_lim, human
+        self.v_min = float(v_lim.flat[v_lim.argmin()])
 
 
 class SafetyScaler:
@@ -109,6 +129,9 @@ class SafetyScaler:
         qd_max = np.asarray(lim.qd_max_rad_s, dtype=float)
         qdd_dt = np.asarray(lim.qdd_max_rad_s2, dtype=float) * dt
         self._qdd_dt = qdd_dt
+        self._qd_max_list = qd_max.tolist()
+        self._qdd_list = (qdd_dt / dt).tolist()  # b of the acceleration rows before the q̇ term
+        self._inv_dt = 1.0 / dt
         # Joint rows as gathers of d and q̇: a = d[idx]·a_scale, b = b_const + q̇[idx]·b_scale.
         self._idx = np.tile(np.arange(6), 4)
         self._a_scale = np.repeat([1.0, -1.0, 1.0 / dt, -1.0 / dt], 6)
@@ -184,6 +207,17 @@ class SafetyScaler:
             return self._error("NaN in the pair geometry or bounds")
         return self._decide(qd, d, pairs)
 
+    def pair_rows(self, q_rad, qd_path_rad_s, human: HumanState) -> PairRows:
+        """Every pair's separation, approach speed per unit α and bound at ``q_rad`` (no policy, no latch)."""
+        caps = self._kin.capsule_state(np.asarray(q_rad, dtype=float))
+        d = np.asarray(qd_path_rad_s, dtype=float)
+        geo = capsule_pairs(caps.a_m, caps.b_m, caps.radius_m, human.a_m, human.b_m, human.radius_m)
+        approach = self._approach_rows(caps, d, geo.lam, geo.normal)
+        v_lim = self._bounds(geo.separation_m, geo.normal, human)
+        names = tuple(human.part_name(i) for i in range(human.n_parts))
+        return PairRows(self._robot_names, names, geo.separation_m, approach, v_lim, geo.contact, geo.lam,
+                        geo.c_robot_m, geo.c_human_m, geo.normal)
+
     # ---------------------------------------------------------------------------------- rows
     def _side(self, human: HumanState, radius_robot: np.ndarray) -> tuple:
         """Human half of the geometry and the radius sums, cached per (immutable) human state."""
@@ -239,7 +273,7 @@ class SafetyScaler:
     # ---------------------------------------------------------------------------------- policy
     def _decide(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs) -> ScalingResult:
         v_lim = pairs.v_lim
-        v_min = float(v_lim.flat[v_lim.argmin()])
+        v_min = pairs.v_min
         if v_min < 0.0 or self.params.min_protective_distance_m <= 0.0:
             inside = v_lim == INSIDE
             trigger = (pairs.gap <= _COINCIDENT_M) | inside | ((v_lim < 0.0) & (pairs.approach >= -TANGENTIAL_TOL_M_S))
@@ -259,6 +293,8 @@ class SafetyScaler:
         return self._solve(qd, d, pairs)
 
     def _solve(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs | None) -> ScalingResult:
+        if self._piqp is None:
+            return self._solve_closed_form(qd, d, pairs)
         a_joint = d[self._idx] * self._a_scale
         b_joint = self._b_const + qd[self._idx] * self._b_scale
         if pairs is None:
@@ -267,17 +303,78 @@ class SafetyScaler:
             n_ssm = pairs.approach.size
             a_k = np.concatenate((pairs.approach.ravel(), a_joint))
             b_k = np.concatenate((pairs.v_lim.ravel(), b_joint))
-        if self._piqp is None:
-            alpha, row, feasible = closed_form_rows(a_k, b_k)
-        else:
-            alpha, row, feasible = self._piqp(a_k, b_k)
+        alpha, row, feasible = self._piqp(a_k, b_k)
         if feasible:
             kind = _row_kind(row, n_ssm)
             return self._make(alpha, kind, True, False, pairs, row if kind == "ssm" else -1, _REASONS[kind])
         # Infeasible: the SSM (and velocity) rows win over the acceleration rows.
         n_hard = n_ssm + 12
         alpha, row, hard_ok = closed_form_rows(a_k[:n_hard], b_k[:n_hard])
-        kind = _row_kind(row, n_ssm)
+        return self._infeasible(alpha, _row_kind(row, n_ssm), row, hard_ok, pairs)
+
+    def _solve_closed_form(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs | None) -> ScalingResult:
+        """The closed form of :func:`closed_form_rows` on the same rows, grouped for speed.
+
+        SSM rows in numpy (one pass), the 24 joint rows as floats, in the same row order so that
+        ties bind the same row. At this point no SSM row has ``a ≈ 0`` with ``b < 0`` (that is a
+        protective stop), and rows with ``v_lim < 0`` are receding, so they only give lower bounds.
+        """
+        u_ssm, pair, l_ssm = math.inf, -1, 0.0
+        if pairs is not None:
+            a = pairs.approach
+            pos = a > ZERO_ROW_TOL
+            upper = np.where(pos, pairs.v_lim / np.where(pos, a, 1.0), np.inf)
+            pair = int(upper.argmin())
+            u_ssm = float(upper.flat[pair])
+            if pairs.v_min < 0.0:
+                neg = a < -ZERO_ROW_TOL
+                lower = np.where(neg, pairs.v_lim / np.where(neg, a, 1.0), -np.inf)
+                l_ssm = float(lower.flat[lower.argmax()])
+        u_vel, row_vel, l_vel, u_acc, row_acc, l_acc, acc_zero_ok = self._joint_bounds(qd.tolist(), d.tolist())
+        # U over all rows, first row in order SSM, velocity, acceleration on ties.
+        u, kind, row = 1.0, "none", -1
+        candidates = ((u_ssm, "ssm", pair), (u_vel, "velocity", row_vel), (u_acc, "acceleration", row_acc))
+        for value, name, index in candidates:
+            if value < u:
+                u, kind, row = value, name, index
+        lower = max(l_ssm, l_vel, l_acc)
+        if lower <= u and u >= 0.0 and acc_zero_ok:
+            return self._make(u, kind, True, False, pairs, row if kind == "ssm" else -1, _REASONS[kind])
+        # Infeasible: the SSM (and velocity) rows win over the acceleration rows.
+        u_hard, kind, row = 1.0, "none", -1
+        for value, name, index in ((u_ssm, "ssm", pair), (u_vel, "velocity", row_vel)):
+            if value < u_hard:
+                u_hard, kind, row = value, name, index
+        hard_ok = max(l_ssm, l_vel) <= u_hard and u_hard >= 0.0
+        return self._infeasible(max(0.0, u_hard), kind, row, hard_ok, pairs)
+
+    def _joint_bounds(self, qd: list[float], d: list[float]):
+        """U, binding row and L of the velocity and of the acceleration rows (same rows as the PIQP path)."""
+        inv_dt = self._inv_dt
+        u_vel = u_acc = math.inf
+        row_vel = row_acc = -1
+        l_vel = l_acc = 0.0
+        zero_ok = True
+        for j, (dj, vj, vmax, acc) in enumerate(zip(d, qd, self._qd_max_list, self._qdd_list, strict=True)):
+            for sign, offset in ((1.0, 0), (-1.0, 6)):
+                a = dj * sign  # velocity row: ±d_j·α ≤ q̇max_j
+                if a > ZERO_ROW_TOL:
+                    if vmax / a < u_vel:
+                        u_vel, row_vel = vmax / a, offset + j
+                elif a < -ZERO_ROW_TOL:
+                    l_vel = max(l_vel, vmax / a)
+                a = dj * (sign * inv_dt)  # acceleration row: ±(d_j·α − q̇_j)/t_ctrl ≤ q̈max_j
+                b = acc + vj * (sign * inv_dt)
+                if a > ZERO_ROW_TOL:
+                    if b / a < u_acc:
+                        u_acc, row_acc = b / a, 12 + offset + j
+                elif a < -ZERO_ROW_TOL:
+                    l_acc = max(l_acc, b / a)
+                elif b < 0.0:
+                    zero_ok = False
+        return u_vel, row_vel, l_vel, u_acc, row_acc, l_acc, zero_ok
+
+    def _infeasible(self, alpha: float, kind: str, row: int, hard_ok: bool, pairs: _Pairs | None) -> ScalingResult:
         reason = "infeasible: acceleration rows dropped, SSM wins" + ("" if hard_ok else " (SSM rows conflict)")
         return self._make(alpha, "ssm" if kind == "none" else kind, False, True, pairs,
                           row if kind == "ssm" else -1, reason)
@@ -327,4 +424,4 @@ def _row_kind(row: int, n_ssm: int) -> str:
     return "velocity" if row < n_ssm + 12 else "acceleration"
 
 
-__all__ = ["LIMITED_BY", "ZERO_ROW_TOL", "SafetyScaler", "ScalingResult"]
+__all__ = ["LIMITED_BY", "ZERO_ROW_TOL", "PairRows", "SafetyScaler", "ScalingResult"]

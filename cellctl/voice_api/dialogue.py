@@ -74,7 +74,7 @@ class CellUnavailableError(DialogueError):
 class Actor:
     """Who asked for a change and how: for the audit log and the loop command's ``source``."""
 
-    identity: str  # "tok-1a2b3c4d", "alexa:9f8e7d6c", "predictor", "task"
+    identity: str  # "tok-1a2b3c4d" (a bearer token), "amzn-9f8e7d6c" (an Alexa user), "predictor", "task"
     via: str  # "rest", "alexa", "robot"
     remote: str | None = None
     request: str | None = None  # "POST /v1/prompts/p-1/answer"
@@ -465,8 +465,13 @@ class DialogueManager:
         with self._lock:
             self.sweep()
             truncated = bool(self._events) and self._events[0].seq > after + 1
-            out = [e for e in self._events if e.seq > after and _visible(e.conversation_id, conversation_id)]
-            out = out[:limit]
+            newer: list[Event] = []
+            for event in reversed(self._events):  # newest first: cost grows with the new events only
+                if event.seq <= after:
+                    break
+                newer.append(event)
+            newer.reverse()
+            out = [e for e in newer if _visible(e.conversation_id, conversation_id)][:limit]
             if deliver_via:
                 for event in out:
                     if event.type == "prompt.created":
@@ -542,10 +547,15 @@ class DialogueManager:
             result.loop_commands.append(command)
             result.messages.append("Stopping the robot." if meaning.loop == "stop" else "Pausing the robot.")
         with self._lock:
+            target, value = self._resolve_answer(conv, meaning, in_reply_to)  # raises before anything changes
             conv.turns += 1
             conv.last_active_at = self._clock()
             self._emit("user.message", conv.id, {"intent": meaning.intent, "text": meaning.text, "by": actor.identity})
-            if not self._try_answer(conv, meaning, actor, in_reply_to, result):
+            if target is not None and value is not None:
+                self._answer(target, value, actor, meaning.text, result)
+                if conv.pending_prompt_id == target.id:
+                    conv.pending_prompt_id = None
+            else:
                 self._act(conv, meaning, actor, result, status)
             if meaning.reply == "end":
                 result.end_session = True
@@ -554,9 +564,10 @@ class DialogueManager:
                 self._emit("bot.message", conv.id, {"text": message})
             return result
 
-    def _try_answer(
-        self, conv: Conversation, meaning: Interpretation, actor: Actor, in_reply_to: str | None, result: TurnResult
-    ) -> bool:
+    def _resolve_answer(
+        self, conv: Conversation, meaning: Interpretation, in_reply_to: str | None
+    ) -> tuple[Prompt | None, str | None]:
+        """The prompt this turn answers and the answer, if any; an explicit ``in_reply_to`` must fit."""
         if in_reply_to is not None:
             target = self.get_prompt(in_reply_to)
             self._check_answerable(target)
@@ -565,19 +576,14 @@ class DialogueManager:
             if target is None or not target.answerable:
                 target = self._active_question(conv.id)
         if target is None:
-            return False
+            return None, None
         value = self._answer_value(target, meaning)
-        if value is None:
-            if in_reply_to is not None:
-                raise InvalidAnswerError(
-                    f"this message does not answer prompt {target.id} (expected: {', '.join(target.spec.expected)})",
-                    expected=list(target.spec.expected),
-                )
-            return False
-        self._answer(target, value, actor, meaning.text, result)
-        if conv.pending_prompt_id == target.id:
-            conv.pending_prompt_id = None
-        return True
+        if value is None and in_reply_to is not None:
+            raise InvalidAnswerError(
+                f"this message does not answer prompt {target.id} (expected: {', '.join(target.spec.expected)})",
+                expected=list(target.spec.expected),
+            )
+        return target, value
 
     def _answer_value(self, prompt: Prompt, meaning: Interpretation) -> str | None:
         if meaning.answer is not None:

@@ -148,9 +148,11 @@ def parse_robot_event(
 def prompt_from_warning(warning: PredictorWarning, default_expires_s: float) -> PromptSpec:
     """The predictor's forecast slowdown -> "I need to pass, can you move?" (once per trajectory)."""
     template = DIALOGS["MoveAway"]
-    text = warning.text.strip()[:MAX_TEXT_CHARS] if isinstance(warning.text, str) and warning.text.strip() else ""
+    text = warning.text.strip() if isinstance(warning.text, str) else ""
+    if text and not text.endswith("?"):  # the predictor describes; the prompt must ask
+        text = text.rstrip(".! ") + ". Can you move?"
     return PromptSpec(
-        text=text or template.text,
+        text=text[:MAX_TEXT_CHARS] or template.text,
         kind="confirm",
         dialog="MoveAway",
         expected=YES_NO,

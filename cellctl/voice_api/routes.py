@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Header, Query, Request, Security
 from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from cellctl.messages import FusedCommand, GestureEvent, GestureId, LoopCommand, VoiceInput
+from cellctl.messages import FusedCommand, GestureEvent, GestureId, VoiceInput
 from cellctl.voice_api.dialogue import Actor, Conversation, Event, TurnResult
 from cellctl.voice_api.intents import Intent, interpret, parse_text
 from cellctl.voice_api.prompts import CancelSpec, parse_prompt_request
@@ -323,10 +323,6 @@ def turn_body(conv: Conversation | None, result: TurnResult) -> dict[str, Any]:
 def voice_dict(v: VoiceInput) -> dict[str, Any]:
     return {"command": v.command.name, "command_id": int(v.command), "area": v.area, "text": v.text,
             "source": v.source, "prompt_id": v.prompt_id, "stamp_s": v.stamp_s}  # fmt: skip
-
-
-def loop_dict(c: LoopCommand) -> dict[str, Any]:
-    return {"kind": c.kind, "source": c.source, "detail": c.detail, "stamp_s": c.stamp_s}
 
 
 def fused_dict(f: FusedCommand) -> dict[str, Any]:

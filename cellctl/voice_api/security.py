@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import hashlib
-import hmac
 import json
 import logging
 import os
@@ -77,8 +76,7 @@ class TokenStore:
         return len(self._by_digest)
 
     def identify(self, token: str) -> Identity | None:
-        identity = self._by_digest.get(_digest(token))
-        return identity
+        return self._by_digest.get(_digest(token))
 
     def from_header(self, authorization: str | None) -> Identity | None:
         token = bearer_token(authorization)
@@ -137,10 +135,6 @@ def bearer_token(authorization: str | None) -> str | None:
 
 def _digest(token: str) -> bytes:
     return hashlib.sha256(token.encode()).digest()
-
-
-def constant_time_equal(a: str, b: str) -> bool:
-    return hmac.compare_digest(a.encode(), b.encode())
 
 
 # ------------------------------------------------------------------------------- rate limit

@@ -30,8 +30,8 @@ KEEP_OPEN_REPLIES = frozenset({"launch", "help", "fallback"})
 def alexa_identity(req: AlexaRequest) -> str:
     """A stable, non-secret name for the Alexa user (for the audit log)."""
     if not req.user_id:
-        return "alexa:anonymous"
-    return "alexa:" + hashlib.sha256(req.user_id.encode()).hexdigest()[:8]
+        return "amzn-anonymous"
+    return "amzn-" + hashlib.sha256(req.user_id.encode()).hexdigest()[:8]
 
 
 class AlexaSkill:

@@ -35,11 +35,18 @@ def test_the_fixture_set_is_complete():
     assert set(REJECTED) <= names
 
 
+@pytest.fixture(scope="module")
+def shared_cell():
+    return make_cell()
+
+
 @pytest.mark.parametrize("path", REQUESTS, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_recorded_request(path: Path):
+def test_recorded_request(path: Path, shared_cell):
     raw = path.read_bytes()
     doc = json.loads(raw)
-    cell = make_cell(clock=_clock_for(doc))
+    cell = shared_cell
+    cell.forget(_clock_for(doc)())  # the fixtures share request ids: each file is a fresh replay window
+    conversations_before = len(cell.service.manager.list_conversations())
     response = cell.client.post("/alexa", content=raw, headers={**auth(OPERATOR), **JSON})
     if path.name in REJECTED:
         assert response.status_code == 400, response.text
@@ -57,7 +64,7 @@ def test_recorded_request(path: Path):
         assert "conversation_id" in body["sessionAttributes"]
     elif kind == "CanFulfillIntentRequest":
         assert body["response"]["canFulfillIntent"]["canFulfill"] == "NO"  # MyNameIsIntent is not ours
-        assert cell.service.manager.list_conversations() == []
+        assert len(cell.service.manager.list_conversations()) == conversations_before
     else:  # SessionEnded, AudioPlayer, PlaybackController, Display, Connections, System: acknowledged
         assert body["response"] == {}
     # None of these third-party intents is one of the cell's: nothing reaches fusion or the loop.

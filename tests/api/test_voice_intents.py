@@ -108,7 +108,8 @@ def test_durations(value, seconds):
 
 
 def test_areas():
-    assert normalize_area("on the left side", AREAS) is None or normalize_area("left side", AREAS) == "left"
+    assert normalize_area("on the left side", AREAS) == "left"
+    assert normalize_area("left side", AREAS) == "left"
     assert normalize_area("the box", AREAS) == "box"
     assert normalize_area("Centre", AREAS) == "center"
     assert normalize_area("there", AREAS) == "here"

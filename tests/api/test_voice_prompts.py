@@ -187,6 +187,15 @@ def test_predictor_warning_becomes_one_prompt_per_trajectory():
     assert cell.service.counters["robot_prompts_duplicate"] == 2
 
 
+def test_a_warning_that_only_describes_is_turned_into_a_question():
+    cell = make_cell()
+    cell.link.push_robot_event(_warning(8, text="I will have to slow down near the center area"))
+    cell.link.push_robot_event(_warning(9, text=""))
+    cell.poll()
+    texts = sorted(p.spec.text for p in cell.service.manager.list_prompts())
+    assert texts == ["I need to pass, can you move?", "I will have to slow down near the center area. Can you move?"]
+
+
 def test_task_layer_prompt_and_cancel_by_correlation():
     cell = make_cell()
     cell.link.push_robot_event({"type": "prompt", "text": "I can't reach the part, shall I re-plan?", "kind": "confirm",

@@ -165,7 +165,7 @@ def test_stop_from_any_channel_reaches_the_loop_first(pki, channel):
     assert link.calls[0] == ("loop", "stop")
     (stop,) = [c for c in link.inner.loop_commands if c.kind == "stop"]
     entries = [e for e in cell.service.audit.recent() if e["action"] == "loop.stop"]
-    assert len(entries) == 1 and entries[0]["identity"].startswith(("tok-", "alexa:"))
+    assert len(entries) == 1 and entries[0]["identity"].startswith(("tok-", "amzn-"))
 
 
 def test_pause_and_resume_commands():
@@ -259,3 +259,42 @@ def test_a_refusing_link_is_reported_never_hidden():
     answer = cell.client.post(f"/v1/prompts/{prompt['id']}/answer", json={"answer": "yes"}, headers=auth(OPERATOR))
     assert answer.status_code == 503
     assert cell.service.manager.get_prompt(prompt["id"]).state.value == "created"  # still open: retry possible
+
+
+def test_a_rejected_message_changes_nothing():
+    cell = make_cell()
+    cid = cell.client.post("/v1/conversations", headers=auth(OPERATOR)).json()["conversation_id"]
+    prompt = cell.client.post("/v1/prompts", json={"dialog": "MoveAway"}, headers=auth(CONTROLLER)).json()["prompt"]
+    before = cell.client.get(f"/v1/conversations/{cid}", headers=auth(VIEWER)).json()
+    for body in ({"text": "put it on the left", "in_reply_to": prompt["id"]}, {"text": "yes", "in_reply_to": "p-x"},
+                 {"intent": "PlaceObjectIntent", "slots": {"area": "moon"}}):  # fmt: skip
+        response = cell.client.post(f"/v1/conversations/{cid}/messages", json=body, headers=auth(OPERATOR))
+        assert 400 <= response.status_code < 500
+    after = cell.client.get(f"/v1/conversations/{cid}", headers=auth(VIEWER)).json()
+    assert (after["turns"], after["last_seq"]) == (before["turns"], before["last_seq"])
+    assert not cell.link.voice_inputs and not cell.link.loop_commands
+    assert cell.service.manager.get_prompt(prompt["id"]).state.value == "created"
+
+
+def test_conversations_see_their_own_and_the_cells_events_only():
+    cell = make_cell()
+    a = cell.client.post("/v1/conversations", headers=auth(OPERATOR)).json()["conversation_id"]
+    b = cell.client.post("/v1/conversations", headers=auth(OPERATOR)).json()["conversation_id"]
+    cell.client.post(f"/v1/conversations/{a}/messages", json={"text": "re-plan"}, headers=auth(OPERATOR))
+    cell.client.post("/v1/prompts", json={"dialog": "MoveAway"}, headers=auth(CONTROLLER))
+    seen_by_b = cell.client.get(f"/v1/conversations/{b}/events", headers=auth(VIEWER)).json()["events"]
+    assert {e["conversation_id"] for e in seen_by_b} <= {b, None}
+    assert "prompt.created" in [e["type"] for e in seen_by_b]
+    seen_by_all = cell.client.get("/v1/events", headers=auth(VIEWER)).json()["events"]
+    assert {a, b, None} <= {e["conversation_id"] for e in seen_by_all}
+
+
+def test_idle_conversations_close_and_the_oldest_is_evicted():
+    cell = make_cell(voice={"conversation_idle_s": 60.0, "max_conversations": 2})
+    ids = [cell.client.post("/v1/conversations", headers=auth(OPERATOR)).json()["conversation_id"] for _ in range(3)]
+    states = {i: cell.client.get(f"/v1/conversations/{i}", headers=auth(VIEWER)).json()["state"] for i in ids}
+    assert states == {ids[0]: "closed", ids[1]: "open", ids[2]: "open"}
+    cell.clock.advance(61.0)
+    cell.poll()
+    closed = cell.client.get(f"/v1/conversations/{ids[2]}", headers=auth(VIEWER)).json()
+    assert closed["state"] == "closed" and closed["close_reason"] == "idle"

@@ -75,6 +75,15 @@ class Cell:
     def poll(self) -> None:
         self.service.poll_once()
 
+    def forget(self, t_s: float) -> None:
+        """Reuse this cell for an unrelated request set: empty the link, forget request ids, set the clock."""
+        from cellctl.voice_api.replay import SeenIds
+
+        for queue in (self.link.loop_commands, self.link.voice_inputs, self.link.gesture_events):
+            queue.clear()
+        self.service.seen_requests = SeenIds(self.service.config.replay_window_s, self.clock)
+        self.clock.t = t_s
+
 
 def make_cell(
     *, mode: str = "local", voice: dict[str, Any] | None = None, clock: FakeClock | None = None,
@@ -282,7 +291,7 @@ def live_server(app: Any) -> Iterator[str]:
     """Serve ``app`` with uvicorn on 127.0.0.1 and an ephemeral port; yields the base URL."""
     import uvicorn
 
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # so asyncio sets TCP_NODELAY
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]

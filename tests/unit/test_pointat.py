@@ -219,7 +219,8 @@ def test_filter_rejects_a_spike_and_keeps_area_with_hysteresis():
 def test_filter_keeps_result_through_brief_loss_then_forgets():
     st = settings(filter_frames=3)
     flt = PointAtFilter(IDENTITY, st)
-    flt.update(arm_frame([1.2, 0, 0.5], [1.0, 0, 0.3]))
+    for _ in range(3):
+        flt.update(arm_frame([1.2, 0, 0.5], [1.0, 0, 0.3]))
     lost = arm_frame([1.2, 0, 0.5], [1.0, 0, 0.3], visible=0.0)
     for _ in range(3):
         assert flt.update(lost).area == "center"
@@ -232,3 +233,18 @@ def test_settings_from_config_reuse_task_areas():
     assert set(st.areas) == set(cfg.task.areas)
     np.testing.assert_allclose(st.areas["left"], cfg.task.areas["left"])
     assert st.max_area_distance_m == cfg.gestures.max_area_distance_m
+
+
+def test_sweeping_arm_does_not_pick_the_areas_it_passes():
+    """An arm rising through "center" on its way to "left" reports only "left", once it holds still."""
+    flt = PointAtFilter(IDENTITY, settings(filter_frames=5, max_spread_rad=0.1))
+    wrist = np.array([1.0, 0.0, 0.3])
+    seen = []
+    sweep = [(0.95, -0.05), (0.85, 0.0), (0.77, 0.02), (0.72, 0.1), (0.68, 0.2), (0.64, 0.3), (0.61, 0.4)]
+    for x, y in sweep + [(0.6, 0.45)] * 8:
+        d = np.array([x, y, 0.0]) - wrist
+        res = flt.update(arm_frame(wrist - 0.25 * d / np.linalg.norm(d), wrist))
+        seen.append(res.area)
+        assert res.steady or res.area is None or res.area == "left"
+    assert "center" not in seen
+    assert seen[-1] == "left"

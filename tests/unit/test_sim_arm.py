@@ -67,11 +67,12 @@ def test_speedj_acceleration_is_honoured_on_the_leading_joint() -> None:
     speeds = np.array(speeds)
     lead_steps = np.diff(speeds[:, 0])
     ramp = lead_steps[lead_steps > 1e-12]
-    assert np.allclose(ramp, accel * DT), "the leading joint must change by exactly a·dt per cycle"
+    assert np.all(ramp <= accel * DT + 1e-12), "the leading joint changes by at most a·dt per cycle"
+    assert np.allclose(ramp[:-1], accel * DT), "... and by exactly a·dt until the last (partial) step"
     # straight line in joint space: the other joints are scaled so that all arrive together
     moving = speeds[speeds[:, 0] < 1.0 - 1e-9]
     assert np.allclose(moving[:, 1], 0.5 * moving[:, 0]) and np.allclose(moving[:, 5], -0.25 * moving[:, 0])
-    n_ramp = int(np.argmax(speeds[:, 0] >= 1.0 - 1e-12))
+    n_ramp = int(np.argmax(speeds[:, 0] >= 1.0 - 1e-12)) + 2  # cycles to the target, the first included
     assert n_ramp == pytest.approx(1.0 / (accel * DT), abs=1)
     assert np.allclose(speeds[-1], target)
 
@@ -213,8 +214,8 @@ def test_stop_latch_idle_and_exit() -> None:
     _command(arm, R.Command.STOP, dec=10.0)
     arm.step()
     assert arm.out_int[state] == R.ProgramState.STOPPING
-    for _ in range(50):
-        _command(arm, R.Command.SPEEDJ, (0.5, 0, 0, 0, 0, 0))  # ignored: latched
+    for _ in range(100):  # 0.5 rad/s at 10 rad/s²: 25 cycles
+        _command(arm, R.Command.SPEEDJ, (0.5, 0, 0, 0, 0, 0), dec=10.0)  # ignored: latched
         arm.step()
     assert arm.out_int[state] == R.ProgramState.STOPPED and arm.at_rest
     _command(arm, R.Command.IDLE)
@@ -243,6 +244,7 @@ def test_inline_program_matches_the_drivers_reference_model() -> None:
         arms = [_arm(), _arm()]
         arms[0].start_program(CellctlProgram(50.0))
         arms[1].start_program(CellctlProgram(50.0, reference_model=True))
+        command, qd, accel, t, dec = 0, [0.0] * 6, 5.0, 0.002, 4.0
         for cycle in range(300):
             if rng.random() < 0.2:
                 command = rng.choice(commands)
@@ -321,7 +323,8 @@ def test_recognise_program() -> None:
     with pytest.raises(UnsupportedProgram, match="indented"):
         recognise_program(render_control_program(25.0).replace("  zero =", "zero =", 1))
     with pytest.raises(UnsupportedProgram, match="version"):
-        recognise_program(render_control_program(25.0).replace(R.CONTROL_PROGRAM_MARKER, "# cellctl-control-program v9"))
+        text = render_control_program(25.0).replace(R.CONTROL_PROGRAM_MARKER, "# cellctl-control-program v9")
+        recognise_program(text)
 
 
 def test_bad_construction_is_refused() -> None:

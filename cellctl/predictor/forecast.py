@@ -1,0 +1,302 @@
+"""One pass of Algorithm 2: roll a virtual robot along the rest of the path (safety.md §7.3).
+
+From the real state (s_real, q̇_real) the virtual robot integrates in s with the loop's own
+safety function (:meth:`cellctl.safety.SafetyScaler.scale`, the same call the loop's tick makes;
+its fallback policy included, so an infeasible LP gives the loop's α), advancing virtual time by
+``t_sim`` per step::
+
+    α = scale(q(s), q̇_v, q'(s)·ṡ_nom, H(T_virt))
+    q̇_v = q'(s)·ṡ_nom·α;   s = min(s + ṡ_nom·α·t_sim, s_end);   T_virt += t_sim
+
+until the path is done, the trigger rule fires (:mod:`cellctl.predictor.trigger`), or the
+horizon is reached. The virtual robot sits exactly on the path (no tracking correction) and
+follows its command exactly; the acceleration rows are evaluated for ``t_sim``.
+
+Exact skips (``cutoff = true``), each giving the α the scaler would return:
+
+- **free cruise**: at α = 1 (so q̇_v is the nominal velocity, which the planner built within the
+  same joint limits), with the latch clear, through cells where :class:`PathTable` proves no
+  robot–human pair can bind, every step is α = 1: the LP's rows are all slack at α = 1 and its
+  optimum is the cap. Steps are counted, not evaluated.
+- **free step**: in such a cell off the cruise (recovering from a slowdown) the scaler is called
+  with no human parts — the joint rows alone give the same α.
+- **fixed point**: α = 0 with q̇_v = 0 and an unchanged latch means the next step has exactly the
+  same inputs, hence the same output, until the predicted person changes; those steps are
+  counted in one go.
+
+``cutoff = false`` evaluates every step (the straightforward forecast, kept for validation and
+for the benchmark's comparison).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cellctl.predictor.humans import STAMP_S, HumanForecast
+from cellctl.predictor.table import PathTable
+from cellctl.predictor.trigger import TriggerRule
+from cellctl.safety import HumanRules, HumanState, SafetyScaler, SsmParams
+
+STATUSES = ("warn", "deferred", "completed", "horizon")
+_END_EPS_S = 1e-9
+_NOBODY = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), STAMP_S)
+
+
+@dataclass(frozen=True)
+class TimelinePoint:
+    """One evaluated step, or a run of ``steps`` identical skipped ones starting at ``t_virt_s``."""
+
+    t_virt_s: float
+    s: float
+    alpha: float
+    limited_by: str
+    robot_part: str = ""
+    human_part: str = ""
+    min_separation_m: float = math.inf
+    steps: int = 1
+    kind: str = "step"  # "step", "free" (no pair can bind), "cruise" (skipped), "hold" (fixed point)
+
+
+@dataclass(frozen=True)
+class Slowdown:
+    """Where the virtual robot first slowed below ``slowdown_alpha``, and what limited it."""
+
+    t_virt_s: float
+    s: float
+    alpha: float
+    robot_part: str
+    human_part: str
+    human: HumanState | None  # the predicted person at that step
+
+
+@dataclass(frozen=True)
+class ForecastResult:
+    """The outcome of one pass (times in virtual seconds from the forecast's start)."""
+
+    status: str  # one of STATUSES
+    t_rem_s: float  # nominal remaining duration from s0
+    t_virt_s: float  # virtual time when the pass ended
+    delay_s: float  # T_virt − (s − s0): the loss so far (a lower bound on the final loss)
+    threshold_s: float  # the loss the rule needs
+    s0: float
+    s_final: float
+    min_alpha: float
+    min_separation_m: float
+    slowdown: Slowdown | None
+    human_model: str
+    steps_evaluated: int
+    steps_free: int
+    steps_skipped: int
+    wall_s: float
+    fired_at_s: float | None = None  # virtual time at which the rule fired
+    timeline: tuple[TimelinePoint, ...] = ()
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return self.steps_evaluated + self.steps_free + self.steps_skipped
+
+    @property
+    def completed(self) -> bool:
+        """The virtual robot reached the end of the path (possibly after the rule fired)."""
+        return self.s_final >= self.s0 + self.t_rem_s - _END_EPS_S
+
+    @property
+    def slowdown_in_s(self) -> float:
+        return self.slowdown.t_virt_s if self.slowdown is not None else math.nan
+
+
+class Forecaster:
+    """The virtual robot: a scaler of its own (latch included) with ``t_sim`` in the acceleration rows."""
+
+    def __init__(self, model, config, solver: str | None = None) -> None:
+        p = config.predictor
+        params = SsmParams.from_config(config.ssm)
+        if p.t_sim_s != params.t_ctrl_s:
+            params = dataclasses.replace(params, t_ctrl_s=p.t_sim_s)
+        self.model = model
+        self.params = params
+        self.scaler = SafetyScaler(model, params, HumanRules.from_config(config.human), solver or config.ssm.solver)
+        self.rule = TriggerRule.from_config(config)
+        self.dt = float(p.t_sim_s)
+        self.horizon_s = float(p.horizon_s)
+        self.slowdown_alpha = float(p.slowdown_alpha)
+        self.grid_step_s = float(p.grid_step_s)
+        self.cutoff = bool(p.cutoff)
+
+    def table(self, path) -> PathTable:
+        """The per-trajectory table (filled lazily as forecasts need it)."""
+        return PathTable(path, self.model, self.model.limits, self.params, self.grid_step_s)
+
+    def run(self, table: PathTable, s0: float, qd0_rad_s, human: HumanForecast, *, record: bool = False,
+            run_to_end: bool = False, cutoff: bool | None = None) -> ForecastResult:
+        """One pass from ``(s0, q̇0)``; ``run_to_end`` keeps rolling after the rule fired (for the timeline)."""
+        return _Pass(self, table, s0, qd0_rad_s, human, record, run_to_end,
+                     self.cutoff if cutoff is None else cutoff).run()
+
+
+class _Pass:
+    """The state of one pass (kept out of :class:`Forecaster` so that a pass is re-entrant)."""
+
+    def __init__(self, fc: Forecaster, table: PathTable, s0, qd0, human: HumanForecast, record, run_to_end, cutoff):
+        self.fc, self.table, self.human = fc, table, human
+        self.s_end = table.s_end
+        self.s0 = min(max(float(s0), 0.0), self.s_end)
+        self.qd0 = np.asarray(qd0, dtype=float).reshape(6)
+        self.record, self.run_to_end = record, run_to_end
+        self.cutoff = cutoff and table.bounded
+        self.timeline: list[TimelinePoint] = []
+        self.t_rem = self.s_end - self.s0
+        self.min_alpha = 1.0
+        self.min_sep = math.inf
+        self.slowdown: Slowdown | None = None
+        self.first_dip: Slowdown | None = None
+        self.fired_at: float | None = None
+        self.n_eval = self.n_free = self.n_skip = 0
+
+    def run(self) -> ForecastResult:
+        fc, table, path, rule = self.fc, self.table, self.table.path, self.fc.rule
+        dt, s_end, horizon, s0 = fc.dt, self.s_end, fc.horizon_s, self.s0
+        scaler = fc.scaler
+        scaler.reset()
+        t_start = time.perf_counter()
+        s, qd, t, delay = s0, self.qd0, 0.0, 0.0
+        cruising = qd_stale = False
+        status = None
+        while True:
+            if s >= s_end - _END_EPS_S:
+                status = status or "completed"
+                break
+            if t >= horizon - 1e-12:
+                status = status or "horizon"
+                break
+            human, valid_until = self.human.at(t)
+            if cruising:
+                n = self._cruise_steps(s, t, human, valid_until, delay)
+                if n > 0:
+                    if self.record:
+                        self.timeline.append(TimelinePoint(t, s, 1.0, "none", steps=n, kind="cruise"))
+                    s, t = min(s + n * dt, s_end), t + n * dt
+                    delay = t - (s - s0)
+                    self.n_skip += n
+                    qd_stale = True
+                    if status is None and rule.fires(t, delay, self.t_rem):
+                        status = self._fire(t)
+                        if not self.run_to_end:
+                            break
+                    continue
+            if qd_stale:  # the cruise ended: q̇_v is the nominal velocity of the previous step
+                prev = path.at(max(s - dt, 0.0))
+                qd, qd_stale = prev.dq_ds * prev.s_dot_nom, False
+            point = path.at(s)
+            d = point.dq_ds * point.s_dot_nom
+            free = self.cutoff and table.is_free(human, table.cell_of(s))
+            latched_before = scaler.latched
+            res = scaler.scale(point.q_rad, qd, d, _NOBODY if free else human, STAMP_S)
+            if free:
+                self.n_free += 1
+                if scaler.latched:  # every pair has v_lim ≥ resume margin: the full call releases the latch
+                    scaler.reset()
+            else:
+                self.n_eval += 1
+            alpha = res.alpha
+            self._note(t, s, alpha, res, human, free)
+            at_rest = not qd.any()
+            qd = alpha * d
+            s_next = min(s + point.s_dot_nom * alpha * dt, s_end)
+            fixed = self.cutoff and alpha == 0.0 and at_rest and scaler.latched == latched_before
+            s, t = s_next, t + dt
+            delay = t - (s - s0)
+            cruising = self.cutoff and alpha == 1.0 and not scaler.latched
+            if status is None and rule.fires(t, delay, self.t_rem):
+                status = self._fire(t)
+                if not self.run_to_end:
+                    break
+            if fixed:  # identical inputs next step: count the held steps until something changes
+                n = self._held_steps(t, valid_until, delay, status is None)
+                if n > 0:
+                    if self.record:
+                        self.timeline.append(TimelinePoint(t, s, 0.0, res.limited_by, res.robot_part, res.human_part,
+                                                           res.min_separation_m, steps=n, kind="hold"))
+                    t += n * dt
+                    delay = t - (s - s0)
+                    self.n_skip += n
+                    if status is None and rule.fires(t, delay, self.t_rem):
+                        status = self._fire(t)
+                        if not self.run_to_end:
+                            break
+        wall = time.perf_counter() - t_start
+        return ForecastResult(
+            status=status, t_rem_s=self.t_rem, t_virt_s=t, delay_s=delay,
+            threshold_s=rule.loss_threshold_s(self.t_rem), s0=s0, s_final=s, min_alpha=self.min_alpha,
+            min_separation_m=self.min_sep, slowdown=self.slowdown or self.first_dip, human_model=self.human.name,
+            steps_evaluated=self.n_eval, steps_free=self.n_free, steps_skipped=self.n_skip, wall_s=wall,
+            fired_at_s=self.fired_at, timeline=tuple(self.timeline),
+            extra={"table_points": table.points_evaluated, "cutoff": self.cutoff, "t_sim_s": dt},
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------------------ helpers
+    def _cruise_steps(self, s: float, t: float, human: HumanState, valid_until: float, delay: float) -> int:
+        """Steps k = 0.. at α = 1 whose s_k = s + k·dt lie in free cells and share ``human``."""
+        table, dt = self.table, self.fc.dt
+        reach_s = (valid_until - t) + dt if math.isfinite(valid_until) else self.s_end - s
+        c = table.cell_of(s)
+        c_stop = table.free_run_end(c, human, int(reach_s / table.h) + 2)
+        s_stop = math.inf if c_stop >= table.n_cells else c_stop * table.h
+        n = _count_below(s, s_stop, dt)
+        n = min(n, _count_below(t, valid_until, dt), _count_below(t, self.fc.horizon_s, dt),
+                _count_below(s, self.s_end - _END_EPS_S, dt))
+        if self.fired_at is None:  # stop the run where the rule would fire (elapsed check)
+            n = min(n, self.fc.rule.steps_to_fire(t, delay, self.t_rem, dt, 1.0))
+        return max(n, 0)
+
+    def _held_steps(self, t: float, valid_until: float, delay: float, armed: bool) -> int:
+        dt = self.fc.dt
+        n = min(_count_below(t, valid_until, dt), _count_below(t, self.fc.horizon_s, dt))
+        if armed:
+            n = min(n, self.fc.rule.steps_to_fire(t, delay, self.t_rem, dt, 0.0))
+        return max(n, 0)
+
+    def _note(self, t: float, s: float, alpha: float, res, human: HumanState, free: bool) -> None:
+        if alpha < self.min_alpha:
+            self.min_alpha = alpha
+        sep = res.min_separation_m
+        if sep < self.min_sep:
+            self.min_sep = sep
+        if self.record:
+            self.timeline.append(TimelinePoint(t, s, alpha, res.limited_by, res.robot_part, res.human_part, sep,
+                                               kind="free" if free else "step"))
+        if self.slowdown is None and alpha < 1.0:
+            dip = Slowdown(t, s, alpha, res.robot_part, res.human_part, human)
+            if self.first_dip is None:
+                self.first_dip = dip
+            if alpha < self.fc.slowdown_alpha and res.limited_by in ("ssm", "protective_stop"):
+                self.slowdown = dip
+
+    def _fire(self, t: float) -> str:
+        self.fired_at = t
+        slowdown = self.slowdown or self.first_dip
+        lead = slowdown.t_virt_s if slowdown is not None else t
+        return "warn" if self.fc.rule.lead_ok(lead) else "deferred"
+
+
+def _count_below(x0: float, limit: float, dt: float) -> int:
+    """How many of x0, x0 + dt, x0 + 2·dt, ... are below ``limit``."""
+    if not limit > x0:
+        return 0
+    if math.isinf(limit):
+        return 1 << 62
+    n = math.ceil((limit - x0) / dt)
+    while n > 0 and x0 + (n - 1) * dt >= limit:  # rounding
+        n -= 1
+    while x0 + n * dt < limit:
+        n += 1
+    return n
+
+
+__all__ = ["STATUSES", "ForecastResult", "Forecaster", "Slowdown", "TimelinePoint"]
