@@ -185,7 +185,7 @@ class VoiceConfig:
     port: int = _f(8080, "web API port", lo=1, hi=65535)
     skill_id: str = _f("", "Alexa skill id (amzn1.ask.skill....); required in production mode, checked in local if set")
     token_env: str = _f("CELLCTL_TOKENS", "environment variable with bearer tokens: 'TOKEN=scope,scope;TOKEN2=scope'")
-    token_file_env: str = _f("CELLCTL_TOKEN_FILE", "environment variable naming a token file ('TOKEN scope,scope' lines)")
+    token_file_env: str = _f("CELLCTL_TOKEN_FILE", "environment variable naming a token file ('TOKEN scopes' lines)")
     allowed_hosts: list[str] = _f(["127.0.0.1", "localhost", "::1"], "Host header allow-list (add tunnel/LAN names)")
     cors_origins: list[str] = _f([], "browser origins allowed by CORS (explicit; '*' is refused)")
     max_body_bytes: int = _f(65536, "largest request body accepted", lo=1024, hi=1_048_576)

@@ -17,7 +17,8 @@ Exact skips (``cutoff = true``), each giving the α the scaler would return:
 - **free cruise**: at α = 1 (so q̇_v is the nominal velocity, which the planner built within the
   same joint limits), with the latch clear, through cells where :class:`PathTable` proves no
   robot–human pair can bind, every step is α = 1: the LP's rows are all slack at α = 1 and its
-  optimum is the cap. Steps are counted, not evaluated.
+  optimum is the cap. Steps are counted, not evaluated. (At the plan's own acceleration limit
+  the acceleration rows round to α = 1 − 1e-16 or so; α ≥ 1 − ``CRUISE_TOL`` counts as 1.)
 - **free step**: in such a cell off the cruise (recovering from a slowdown) the scaler is called
   with no human parts — the joint rows alone give the same α.
 - **fixed point**: α = 0 with q̇_v = 0 and an unchanged latch means the next step has exactly the
@@ -44,6 +45,8 @@ from cellctl.safety import HumanRules, HumanState, SafetyScaler, SsmParams
 
 STATUSES = ("warn", "deferred", "completed", "horizon")
 _END_EPS_S = 1e-9
+CRUISE_TOL = 1e-9  # α within this of 1 counts as 1 (the acceleration rows at the plan's own limit round)
+DIP_TOL = 1e-6  # α below 1 − this counts as slowed at all
 _NOBODY = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), STAMP_S)
 
 
@@ -212,7 +215,7 @@ class _Pass:
             fixed = self.cutoff and alpha == 0.0 and at_rest and scaler.latched == latched_before
             s, t = s_next, t + dt
             delay = t - (s - s0)
-            cruising = self.cutoff and alpha == 1.0 and not scaler.latched
+            cruising = self.cutoff and alpha >= 1.0 - CRUISE_TOL and not scaler.latched
             if status is None and rule.fires(t, delay, self.t_rem):
                 status = self._fire(t)
                 if not self.run_to_end:
@@ -271,7 +274,7 @@ class _Pass:
         if self.record:
             self.timeline.append(TimelinePoint(t, s, alpha, res.limited_by, res.robot_part, res.human_part, sep,
                                                kind="free" if free else "step"))
-        if self.slowdown is None and alpha < 1.0:
+        if self.slowdown is None and alpha < 1.0 - DIP_TOL:
             dip = Slowdown(t, s, alpha, res.robot_part, res.human_part, human)
             if self.first_dip is None:
                 self.first_dip = dip

@@ -321,10 +321,8 @@ class TaskLayer:
         if self.hold is None and self._dwell_until_s is not None and now >= self._dwell_until_s:
             self._dwell_until_s = None
             self._dwell_done(view)
-        if self.phase == Phase.WAIT_AREA and self.dialogue and now - self._phase_since_s >= self.task.handover_timeout_s:
-            step = self.current_step
-            self._ask(f"task:where:{self.step_index}",
-                      talk.where_to_put(self.step_index, step.part, self.scenario.areas, self.task.prompt_expires_s))
+        if self.phase == Phase.WAIT_AREA and now - self._phase_since_s >= self.task.handover_timeout_s:
+            self._ask_where()
         self._watch_slowdown(view)
 
     # ------------------------------------------------------------------ the sequence
@@ -498,7 +496,7 @@ class TaskLayer:
 
     def _watch_slowdown(self, view: RobotView) -> None:
         m = self.motion
-        moving = m is not None and m.started and not m.aborted and view.loop_state == "moving" and self.hold is None
+        moving = m is not None and m.started and not m.pending and view.loop_state == "moving" and self.hold is None
         if not moving or view.alpha >= self.task.blocked_alpha:
             self._slow_since_s = None
             return
@@ -542,10 +540,9 @@ class TaskLayer:
     # ------------------------------------------------------------------ destinations
     def set_destination(self, area: str | None, view: RobotView, how: str) -> None:
         if area is None:
-            step = self.current_step
-            if self.dialogue and step is not None:
-                self._ask(f"task:where:{self.step_index}",
-                          talk.where_to_put(self.step_index, step.part, self.scenario.areas, self.task.prompt_expires_s))
+            if self.dialogue and self.current_step is not None:
+                self._asked.discard(f"task:where:{self.step_index}")  # asked for: ask (again)
+                self._ask_where()
             else:
                 self._say("Where shall I put it? Say an area, or point at it.")
             return
@@ -584,6 +581,12 @@ class TaskLayer:
         self._asked.add(correlation_id)
         self._open_prompts.add(correlation_id)
         self._emit(event, "prompt", correlation_id)
+
+    def _ask_where(self) -> None:
+        step = self.current_step
+        if step is not None:
+            event = talk.where_to_put(self.step_index, step.part, self.scenario.areas, self.task.prompt_expires_s)
+            self._ask(f"task:where:{self.step_index}", event)
 
     def _cancel(self, correlation_id: str) -> None:
         if correlation_id in self._open_prompts:

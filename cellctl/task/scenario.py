@@ -46,10 +46,12 @@ class Scenario:
         steps = []
         for i, part in enumerate(task.sequence):
             if part not in task.parts:
-                raise ConfigError(f"task.sequence[{i}]", f"unknown part {part!r} (known: {', '.join(sorted(task.parts))})")
+                known = ", ".join(sorted(task.parts))
+                raise ConfigError(f"task.sequence[{i}]", f"unknown part {part!r} (known: {known})")
             bin_name = task.parts[part]
             if bin_name not in task.bins:
-                raise ConfigError(f"task.parts.{part}", f"unknown bin {bin_name!r} (known: {', '.join(sorted(task.bins))})")
+                known = ", ".join(sorted(task.bins))
+                raise ConfigError(f"task.parts.{part}", f"unknown bin {bin_name!r} (known: {known})")
             steps.append(Step(i, part, bin_name))
         return cls(tuple(steps), tuple(task.areas), tuple(task.bins))
 

@@ -394,18 +394,19 @@ async def _stream(service: VoiceService, _request: Request, conversation_id: str
         if cursor is None:  # a new client: what is open now, then everything after
             cursor = manager.last_seq
             prompts = manager.open_prompts_for(conversation_id)
-            yield sse("snapshot", cursor, {"open_prompts": [p.to_dict() for p in prompts], "last_seq": cursor})
-            for prompt in prompts:
+            snapshot = sse("snapshot", cursor, {"open_prompts": [p.to_dict() for p in prompts], "last_seq": cursor})
+            for prompt in prompts:  # marked as it is handed to the socket (code after a yield may never run)
                 manager.mark_delivered(prompt.id, "sse")
+            yield snapshot
         else:
             yield ": resuming\n\n"
         while not service.closing:
             waiter = service.broadcaster.current()
             found, _truncated = manager.events_after(cursor, conversation_id, limit=500)
             for event in found:
-                yield sse(event.type, event.seq, event.to_dict())
                 cursor = event.seq
                 _delivered(service, event)
+                yield sse(event.type, event.seq, event.to_dict())
             if not await service.broadcaster.wait(waiter, service.config.sse_heartbeat_s):
                 yield ": keep-alive\n\n"
     finally:

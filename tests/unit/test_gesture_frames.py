@@ -113,3 +113,13 @@ def test_resampler_restarts_on_gap_and_backwards_stamp():
     assert r.push(10.5) == (True, 1)  # backwards
     runs = resample_runs(np.array([0.0, 0.1, 0.9, 1.0]), 15.0, 0.5)
     assert [list(x) for x in runs] == [[0, 1], [2, 3]]
+
+
+def test_frames_geometry_and_point_at_do_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import cellctl.gestures, cellctl.gestures.frames, cellctl.gestures.pointat, "
+            "cellctl.gestures.features, cellctl.gestures.recording, cellctl.gestures.synthetic; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
