@@ -168,6 +168,9 @@ class PredictorConfig:
     grid_step_s: float = _f(0.02, "tabulation step in s (nominal seconds) of the per-trajectory table",
                             lo=0.001, hi=0.5)
     cutoff: bool = _f(True, "exact skips (free cruise, fixed points); false evaluates every step")
+    crawl_step_s: float = _f(0.02, "step while the virtual robot crawls (α < crawl_alpha, SSM-limited); 0: off",
+                             lo=0.0, hi=0.2)
+    crawl_alpha: float = _f(0.1, "α below which an SSM-limited virtual robot counts as crawling", lo=0.0, hi=1.0)
     wait_motion_m: float = _f(0.15, "predicted motion before the slowdown above which the advice is 'wait'",
                               lo=0.0, hi=5.0)
     area_radius_m: float = _f(0.45, "a conflict farther than this (xy) from every named area names none",

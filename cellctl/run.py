@@ -262,15 +262,15 @@ class Cell:
         while True:
             if self.stop_requested.is_set():
                 return self.shutdown(self.stop_reason or "stop requested", EXIT_OK)
+            for part in self.parts:  # first: a dead simulator takes the loop with it, and is the cause
+                if not part.is_alive():
+                    return self.part_died(f"the {part.name} died (exit code {_exit_text(part.exitcode)})")
             if not self.loop.is_alive():
                 return self.loop_died()
             if not self.web.is_alive():
                 return self.part_died(f"the web process died (exit code {_exit_text(self.web.exitcode)})")
             if self.relay is not None and not self.relay.is_alive():
                 return self.part_died(f"the human feed relay stopped ({self.relay.error})")
-            for part in self.parts:
-                if not part.is_alive():
-                    return self.part_died(f"the {part.name} died (exit code {_exit_text(part.exitcode)})")
             if opts.duration_s is not None and time.monotonic() - ready_s >= opts.duration_s:
                 return self.shutdown(f"--duration {opts.duration_s:g} s elapsed", EXIT_OK)
             self._handle_events()

@@ -61,19 +61,23 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
     config = FusionConfig()
     fused: list[FusedCommand] = []
     service = FusionService(classifier, config, on_fused=fused.append, known_areas=("left", "center", "right"))
-    period_s = config.window_s + config.grace_s + 1.0
-    close_after_s = config.window_s + config.grace_s
+    period_s = config.window_s + config.grace_s + 2.0
+    close_at_s = config.window_s + config.grace_s + 0.5  # every scene's inputs lie within its first 0.3 s
 
     samples: list[int] = []
     for i in range(windows + 50):
         t = 100.0 + i * period_s
         for item in _inputs(i, t):
             service.submit(item)
-        service.step(t + 0.5)  # inputs enter the open window
+        if service.step(t + 0.5):  # inputs enter the open window; nothing may close here
+            raise RuntimeError("fusion bench: a window closed before its time")
         t0 = time.perf_counter_ns()
-        service.step(t + close_after_s)  # the window closes: encode, MLP, grammar, on_fused
+        decided = service.step(t + close_at_s)  # the window closes: encode, MLP, grammar, on_fused
+        elapsed_ns = time.perf_counter_ns() - t0
+        if len(decided) != 1:
+            raise RuntimeError(f"fusion bench: expected one decided window, got {len(decided)}")
         if i >= 50:
-            samples.append(time.perf_counter_ns() - t0)
+            samples.append(elapsed_ns)
     results = [("window close -> FusedCommand (FusionService.step)", *_stats_ms(samples))]
 
     windows_list = []
@@ -81,7 +85,7 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
     for i in range(len(_SCENES)):
         for item in _inputs(i, i * period_s):
             tm.add(item)
-        windows_list.extend(tm.poll(i * period_s + config.window_s))
+        windows_list.extend(tm.poll(i * period_s + close_at_s))
     tensors = [w.tensor for w in windows_list]
     results.append(("MLP forward + softmax (1 window)", *_time(lambda i: classifier.predict_proba(
         tensors[i % len(tensors)]), windows)))  # fmt: skip
@@ -93,7 +97,8 @@ def measure_latency(windows: int = 2000, model_path: str | Path | None = None) -
         manager = TimeManager(config.window_s, classifier.slots_per_channel)
         for item in _inputs(i, 0.0):
             manager.add(item)
-        manager.poll(config.window_s)
+        if len(manager.poll(close_at_s)) != 1:
+            raise RuntimeError("fusion bench: the time manager did not close the window")
 
     results.append(("time manager add + close + encode", *_time(close_one, windows)))
     return results

@@ -4,20 +4,23 @@ The rule for what the grammar does not define (reference/fusion.md §2.3 and R9)
 
 1. **Grammar check first.** The window's distinct ids per channel are looked up in the table of
    §3.1. An *undefined* window (two different ids on one channel, or a pair that is no row) never
-   becomes a command, whatever the network says. If some row can be read from it by dropping
-   inputs (or voice 3 read as "there" with a point-at / as a named area without one), the operator
-   gets a clarification prompt, "Did you mean …?"; otherwise it is "no command" (logged only).
+   becomes a command, whatever the network says. The operator is asked instead, with the rows
+   that can be read from the window (:func:`cellctl.fusion.grammar.candidates`): one reading →
+   "Did you mean: <it>?" (yes/no); several → "Did you mean: <a> or <b>? Please say it again.";
+   none → "no command" (logged only; with the current table every real window has a reading).
 2. **The classifier must agree.** A defined window becomes its command only if the network's
    arg-max is that same command with a probability of at least ``confidence_threshold``
-   (0.8, reference §10); otherwise the operator is asked "Did you mean <the grammar's command>?".
+   (0.8, reference §10); otherwise the operator is asked "Did you mean: <the grammar's command>?".
    The network is trained to give EMPTY_COMMAND for undefined windows too, so either alone would
    refuse them; both must say yes for a command to go out.
 3. **Arguments.** A command that needs an area or a duration gets it from the window's inputs
-   (voice area for rows 1–2, the last point-at area for row 3, the parsed duration for WAIT_TIME).
-   A missing, unknown or unparseable argument turns the command into a clarification prompt.
+   (voice area for rows 1–2, the last point-at area that hit an area for row 3, the parsed
+   duration for WAIT_TIME). A missing or unknown area asks "Where should I place the object? Did
+   you mean the left, center or right area?"; an unreadable or too long duration asks again.
 
 So only a defined window with an agreeing, confident classifier and complete arguments moves
-anything; every other path ends in a question or in nothing.
+anything; every other path ends in a question or in nothing. Questions use the voice API's prompt
+kinds (``confirm``, ``elicit``, ``inform``); see :class:`Clarification`.
 """
 
 from __future__ import annotations

@@ -51,8 +51,7 @@ MOTION_COMMANDS: frozenset[FusedId] = frozenset(set(FusedId) - NON_MOTION_COMMAN
 AREA_FROM_VOICE: frozenset[FusedId] = frozenset({F.PLACE_OBJECT_GIVEN_AREA, F.PLACE_OBJECT_GIVEN_AREA_POINT_AT})
 AREA_FROM_POINT_AT: frozenset[FusedId] = frozenset({F.PLACE_OBJECT_POINT_AT})
 
-# How a command reads in a clarification question ("Did you mean <phrase>?"); {area} and
-# {duration} are filled when known.
+# How a command reads in a clarification question ("Did you mean: <phrase>?"); see phrase().
 PHRASES: Mapping[FusedId, str] = MappingProxyType(
     {
         F.EMPTY_COMMAND: "nothing",

@@ -42,7 +42,11 @@ Input = GestureEvent | VoiceInput
 
 @dataclass(frozen=True)
 class Window:
-    """One closed recognition window: its inputs, its tensor and its timing."""
+    """One closed recognition window: its inputs, its tensor and its timing.
+
+    ``index`` counts the time manager's windows from 0; the service uses -1 for the one-input
+    windows of the STOP/PAUSE fast path and for an answer fused with its question's inputs.
+    """
 
     index: int
     open_s: float

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", choices=("stationary", "constant_velocity"), help="human model (predictor.human_model)")
     parser.add_argument("--step", type=float, metavar="S", help="virtual step t_sim in seconds (predictor.t_sim_s)")
     parser.add_argument("--no-cutoff", action="store_true", help="evaluate every step (the straightforward forecast)")
+    parser.add_argument("--horizon", type=float, metavar="S", help="virtual seconds to look ahead (predictor.horizon_s)")
     parser.add_argument("--every", type=float, default=0.25, metavar="S",
                         help="timeline resolution in virtual seconds (default 0.25; 0: every evaluated step)")
     parser.add_argument("--actual", action="store_true",
@@ -59,11 +60,13 @@ def build_config(scenario, args: argparse.Namespace):
         predictor["t_sim_s"] = args.step
     if args.no_cutoff:
         predictor["cutoff"] = False
+    if args.horizon is not None:
+        predictor["horizon_s"] = args.horizon
     raw["predictor"] = predictor
     return parse_config(raw)
 
 
-def forecast_scenario(scenario, config, record: bool = True):
+def forecast_scenario(scenario, config, record: bool = True, run_to_end: bool = True):
     """``(result, table, warning or None, human forecast)`` for a scenario, as the predictor computes them."""
     from cellctl.loop import model_from_config
     from cellctl.planning.path import JointPath
@@ -82,7 +85,7 @@ def forecast_scenario(scenario, config, record: bool = True):
         qd0 = np.zeros(6) if s0 <= 0.0 else path.at(s0).dq_ds
     human = scenario.person.state_at(0.0)
     hf = forecast_human(human, HumanModelParams.from_config(config))
-    result = fc.run(table, s0, qd0, hf, record=record, run_to_end=True)
+    result = fc.run(table, s0, qd0, hf, record=record, run_to_end=run_to_end)
     warning = None
     if result.fired_at_s is not None:
         warning = compose_warning(result, table, path.trajectory_id, WarningParams.from_config(config), human)
@@ -146,7 +149,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"cellctl predict: {exc}", file=sys.stderr)
         return 2
     # the predictor process stops where the rule fires: time that pass alone
-    pass_result, *_ = forecast_scenario(scenario, config, record=False) if result.fired_at_s is not None else (None,)
+    pass_result = None
+    if result.fired_at_s is not None:
+        pass_result = forecast_scenario(scenario, config, record=False, run_to_end=False)[0]
     actual = None
     if args.actual:
         if scenario.s > 0.0:

@@ -25,6 +25,14 @@ Exact skips (``cutoff = true``), each giving the α the scaler would return:
   same inputs, hence the same output, until the predicted person changes; those steps are
   counted in one go.
 
+One documented approximation, **crawl steps** (``crawl_step_s`` > ``t_sim``; 0 turns it off):
+when the SSM row holds the virtual robot below ``crawl_alpha`` (a person in the way: α decays
+towards 0 as the robot creeps up to the protective distance, often for the whole horizon), the
+pass takes steps of ``crawl_step_s`` with a second scaler whose acceleration rows use that step.
+It leaves the crawl (back to ``t_sim``, same state) as soon as α rises above ``crawl_alpha``,
+another row limits, the latch sets, or the predicted person changes within the step. Its effect
+on the verdict and on T_virt is measured in the tests and ``benchmarks/predictor.py``.
+
 ``cutoff = false`` evaluates every step (the straightforward forecast, kept for validation and
 for the benchmark's comparison).
 """
@@ -47,6 +55,7 @@ STATUSES = ("warn", "deferred", "completed", "horizon")
 _END_EPS_S = 1e-9
 CRUISE_TOL = 1e-9  # α within this of 1 counts as 1 (the acceleration rows at the plan's own limit round)
 DIP_TOL = 1e-6  # α below 1 − this counts as slowed at all
+CRAWL_REENTRY_STEPS = 10
 _NOBODY = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), STAMP_S)
 
 
@@ -62,7 +71,7 @@ class TimelinePoint:
     human_part: str = ""
     min_separation_m: float = math.inf
     steps: int = 1
-    kind: str = "step"  # "step", "free" (no pair can bind), "cruise" (skipped), "hold" (fixed point)
+    kind: str = "step"  # "step", "free" (no pair can bind), "cruise" (skipped), "hold" (fixed point), "crawl"
 
 
 @dataclass(frozen=True)
@@ -96,13 +105,19 @@ class ForecastResult:
     steps_free: int
     steps_skipped: int
     wall_s: float
+    steps_crawl: int = 0  # crawl steps taken (each lasting crawl_step_s)
     fired_at_s: float | None = None  # virtual time at which the rule fired
     timeline: tuple[TimelinePoint, ...] = ()
     extra: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
-        return self.steps_evaluated + self.steps_free + self.steps_skipped
+        """The number of ``t_sim`` steps the pass stands for."""
+        return int(round(self.t_virt_s / self.extra.get("t_sim_s", 1.0)))
+
+    @property
+    def scaler_calls(self) -> int:
+        return self.steps_evaluated + self.steps_free + self.steps_crawl
 
     @property
     def completed(self) -> bool:
@@ -131,28 +146,40 @@ class Forecaster:
         self.slowdown_alpha = float(p.slowdown_alpha)
         self.grid_step_s = float(p.grid_step_s)
         self.cutoff = bool(p.cutoff)
+        self.crawl_alpha = float(p.crawl_alpha)
+        self.crawl_dt = float(p.crawl_step_s) if p.crawl_step_s > self.dt else 0.0
+        self.crawl_scaler = None
+        if self.crawl_dt:
+            crawl_params = dataclasses.replace(params, t_ctrl_s=self.crawl_dt)
+            self.crawl_scaler = SafetyScaler(model, crawl_params, HumanRules.from_config(config.human),
+                                             solver or config.ssm.solver)
 
     def table(self, path) -> PathTable:
         """The per-trajectory table (filled lazily as forecasts need it)."""
         return PathTable(path, self.model, self.model.limits, self.params, self.grid_step_s)
 
     def run(self, table: PathTable, s0: float, qd0_rad_s, human: HumanForecast, *, record: bool = False,
-            run_to_end: bool = False, cutoff: bool | None = None) -> ForecastResult:
-        """One pass from ``(s0, q̇0)``; ``run_to_end`` keeps rolling after the rule fired (for the timeline)."""
+            run_to_end: bool = False, cutoff: bool | None = None, crawl: bool = True) -> ForecastResult:
+        """One pass from ``(s0, q̇0)``; ``run_to_end`` keeps rolling after the rule fired (for the timeline).
+
+        ``cutoff`` overrides ``predictor.cutoff``; ``crawl = False`` turns the crawl steps off.
+        """
         return _Pass(self, table, s0, qd0_rad_s, human, record, run_to_end,
-                     self.cutoff if cutoff is None else cutoff).run()
+                     self.cutoff if cutoff is None else cutoff, crawl and self.crawl_scaler is not None).run()
 
 
 class _Pass:
     """The state of one pass (kept out of :class:`Forecaster` so that a pass is re-entrant)."""
 
-    def __init__(self, fc: Forecaster, table: PathTable, s0, qd0, human: HumanForecast, record, run_to_end, cutoff):
+    def __init__(self, fc: Forecaster, table: PathTable, s0, qd0, human: HumanForecast, record, run_to_end, cutoff,
+                 crawl):
         self.fc, self.table, self.human = fc, table, human
         self.s_end = table.s_end
         self.s0 = min(max(float(s0), 0.0), self.s_end)
         self.qd0 = np.asarray(qd0, dtype=float).reshape(6)
         self.record, self.run_to_end = record, run_to_end
         self.cutoff = cutoff and table.bounded
+        self.crawl = crawl
         self.timeline: list[TimelinePoint] = []
         self.t_rem = self.s_end - self.s0
         self.min_alpha = 1.0
@@ -160,7 +187,7 @@ class _Pass:
         self.slowdown: Slowdown | None = None
         self.first_dip: Slowdown | None = None
         self.fired_at: float | None = None
-        self.n_eval = self.n_free = self.n_skip = 0
+        self.n_eval = self.n_free = self.n_skip = self.n_crawl = 0
 
     def run(self) -> ForecastResult:
         fc, table, path, rule = self.fc, self.table, self.table.path, self.fc.rule
@@ -169,7 +196,9 @@ class _Pass:
         scaler.reset()
         t_start = time.perf_counter()
         s, qd, t, delay = s0, self.qd0, 0.0, 0.0
-        cruising = qd_stale = False
+        cruising = qd_stale = crawling = False
+        crawl_dt, crawler = fc.crawl_dt, fc.crawl_scaler
+        crawl_after = -math.inf
         status = None
         while True:
             if s >= s_end - _END_EPS_S:
@@ -179,6 +208,20 @@ class _Pass:
                 status = status or "horizon"
                 break
             human, valid_until = self.human.at(t)
+            if crawling:
+                step = self._crawl_step(s, qd, t, human, valid_until)
+                if step is None:
+                    crawling = False
+                    crawl_after = t + CRAWL_REENTRY_STEPS * dt  # hysteresis: some fine steps before trying again
+                else:
+                    alpha, qd, s = step
+                    t += crawl_dt
+                    delay = t - (s - s0)
+                    if status is None and rule.fires(t, delay, self.t_rem):
+                        status = self._fire(t)
+                        if not self.run_to_end:
+                            break
+                    continue
             if cruising:
                 n = self._cruise_steps(s, t, human, valid_until, delay)
                 if n > 0:
@@ -216,6 +259,10 @@ class _Pass:
             s, t = s_next, t + dt
             delay = t - (s - s0)
             cruising = self.cutoff and alpha >= 1.0 - CRUISE_TOL and not scaler.latched
+            if (self.crawl and not free and alpha < fc.crawl_alpha and res.limited_by == "ssm" and not scaler.latched
+                    and t + crawl_dt <= valid_until and t >= crawl_after):
+                crawling = True
+                crawler.reset()
             if status is None and rule.fires(t, delay, self.t_rem):
                 status = self._fire(t)
                 if not self.run_to_end:
@@ -239,11 +286,28 @@ class _Pass:
             threshold_s=rule.loss_threshold_s(self.t_rem), s0=s0, s_final=s, min_alpha=self.min_alpha,
             min_separation_m=self.min_sep, slowdown=self.slowdown or self.first_dip, human_model=self.human.name,
             steps_evaluated=self.n_eval, steps_free=self.n_free, steps_skipped=self.n_skip, wall_s=wall,
+            steps_crawl=self.n_crawl,
             fired_at_s=self.fired_at, timeline=tuple(self.timeline),
-            extra={"table_points": table.points_evaluated, "cutoff": self.cutoff, "t_sim_s": dt},
+            extra={"table_points": table.points_evaluated, "cutoff": self.cutoff, "t_sim_s": dt,
+                   "crawl_step_s": fc.crawl_dt if self.crawl else 0.0},
         )  # fmt: skip
 
     # ------------------------------------------------------------------------------ helpers
+    def _crawl_step(self, s: float, qd: np.ndarray, t: float, human: HumanState, valid_until: float):
+        """One crawl step ``(α, q̇, s)``, or None to leave the crawl (nothing applied)."""
+        fc = self.fc
+        if t + fc.crawl_dt > valid_until:
+            return None
+        point = self.table.path.at(s)
+        d = point.dq_ds * point.s_dot_nom
+        res = fc.crawl_scaler.scale(point.q_rad, qd, d, human, STAMP_S)
+        alpha = res.alpha
+        if res.limited_by != "ssm" or alpha >= fc.crawl_alpha or fc.crawl_scaler.latched or alpha <= 0.0:
+            return None
+        self.n_crawl += 1
+        self._note(t, s, alpha, res, human, False, kind="crawl")
+        return alpha, alpha * d, min(s + point.s_dot_nom * alpha * fc.crawl_dt, self.s_end)
+
     def _cruise_steps(self, s: float, t: float, human: HumanState, valid_until: float, delay: float) -> int:
         """Steps k = 0.. at α = 1 whose s_k = s + k·dt lie in free cells and share ``human``."""
         table, dt = self.table, self.fc.dt
@@ -265,7 +329,7 @@ class _Pass:
             n = min(n, self.fc.rule.steps_to_fire(t, delay, self.t_rem, dt, 0.0))
         return max(n, 0)
 
-    def _note(self, t: float, s: float, alpha: float, res, human: HumanState, free: bool) -> None:
+    def _note(self, t: float, s: float, alpha: float, res, human: HumanState, free: bool, kind: str = "") -> None:
         if alpha < self.min_alpha:
             self.min_alpha = alpha
         sep = res.min_separation_m
@@ -273,7 +337,7 @@ class _Pass:
             self.min_sep = sep
         if self.record:
             self.timeline.append(TimelinePoint(t, s, alpha, res.limited_by, res.robot_part, res.human_part, sep,
-                                               kind="free" if free else "step"))
+                                               kind=kind or ("free" if free else "step")))
         if self.slowdown is None and alpha < 1.0 - DIP_TOL:
             dip = Slowdown(t, s, alpha, res.robot_part, res.human_part, human)
             if self.first_dip is None:

@@ -93,12 +93,12 @@ class VirtualCell:
     def step(self) -> None:
         loop = self.loop
         loop.tick()
-        loop.after_tick()
-        tracker = loop.tracker
+        tracker = loop.tracker  # as the tick left it (after_tick may plan a new path)
         self.run.ticks.append(TickRecord(loop.now_s, loop.loop_state.name.lower(),
                                          tracker.trajectory_id if tracker else None,
                                          tracker.s if tracker else math.nan, tracker.s_end if tracker else math.nan,
                                          loop.alpha, loop.limited_by))
+        loop.after_tick()
         if self.service is not None:
             snapshot = self.snapshots.poll_latest()
             if snapshot is not None:
@@ -110,18 +110,16 @@ class VirtualCell:
 
     def run_until(self, done, max_s: float) -> bool:
         """Step until ``done(cell)`` or ``max_s`` of virtual time; True if ``done`` held."""
-        t_end = self.loop.now_s + max_s
-        while self.loop.now_s < t_end:
+        for _ in range(int(math.ceil(max_s / self.period_s))):
             self.step()
             if done(self):
                 return True
         return False
 
     def trajectory_done(self, trajectory_id: int) -> bool:
-        tracker = self.loop.tracker
+        """The last tick brought the trajectory's s to its end."""
         rows = self.run.ticks
-        return bool(rows) and rows[-1].trajectory_id == trajectory_id and rows[-1].s >= rows[-1].s_end or (
-            tracker is None and any(r.trajectory_id == trajectory_id for r in rows[-5:]))
+        return bool(rows) and rows[-1].trajectory_id == trajectory_id and rows[-1].s >= rows[-1].s_end
 
     def close(self) -> None:
         self.backend.close()

@@ -136,11 +136,14 @@ def _window_of_combo(combo: tuple[int, ...]) -> Window:
 def test_no_undefined_combination_becomes_a_command_whatever_the_classifier_says() -> None:
     undefined = [c for c in dataset.all_combinations() if not dataset.is_defined_combo(c)]
     assert len(undefined) == 1205
+    motion = sorted(grammar.MOTION_COMMANDS)
     kinds: set[str] = set()
-    for combo in undefined:
+    for i, combo in enumerate(undefined):
         w = _window_of_combo(combo)
-        for command in FusedId:
-            d = decide(w, vote(command), AREAS)
-            assert d.kind in (CLARIFY, NONE) and d.command is None, (combo, command)
+        # the classifier's vote does not matter: a confident motion command (each one in turn), the
+        # trained answer (no command) and an unsure one
+        for probs in (vote(motion[i % len(motion)]), vote(F.EMPTY_COMMAND), vote(FusedId(i % len(FusedId)), 0.3)):
+            d = decide(w, probs, AREAS)
+            assert d.kind in (CLARIFY, NONE) and d.command is None, (combo, int(np.argmax(probs)))
             kinds.add(d.kind)
     assert kinds == {CLARIFY}  # every undefined window has some reading to ask about

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cellctl.fusion.time_manager import TimeManager, encode_tensor
 from cellctl.messages import GestureEvent, GestureId, VoiceId, VoiceInput
@@ -175,3 +177,43 @@ def test_encode_tensor_pads_with_zeros_and_ignores_empty_ids() -> None:
     assert encode_tensor([0, 2, 2, 0], [5, 0, 5]) == ((2.0, 0.0, 5.0, 0.0), False)
     assert encode_tensor([1, 2, 3], [], slots_per_channel=2) == ((1.0, 2.0, 0.0, 0.0), True)
     assert encode_tensor([3], [4, 6], slots_per_channel=3) == ((3.0, 0.0, 0.0, 4.0, 6.0, 0.0), False)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.booleans(),  # gesture or voice
+            st.integers(min_value=0, max_value=11),
+            st.floats(min_value=0.0, max_value=20.0, allow_nan=False),  # stamp
+            st.floats(min_value=0.0, max_value=0.5, allow_nan=False),  # delivery delay
+        ),
+        max_size=25,
+    ),
+    st.floats(min_value=0.0, max_value=0.3, allow_nan=False),
+)
+def test_every_input_lands_in_exactly_one_ordered_window(raw: list, grace_s: float) -> None:
+    tm = TimeManager(window_s=W, grace_s=grace_s)
+    items = []
+    for is_gesture, ident, stamp, delay in raw:
+        item = gesture(GestureId(ident % 4), stamp) if is_gesture else voice(VoiceId(ident), stamp)
+        items.append((stamp + delay, item))
+    windows = []
+    for arrival, item in sorted(items, key=lambda a: a[0]):  # delivered in arrival order, polled as time passes
+        windows += tm.poll(arrival)
+        tm.add(item)
+    windows += tm.poll(100.0) + tm.flush(100.0)
+    assert not tm.is_open
+    kept = [id(i) for _a, i in items if not ((isinstance(i, GestureEvent) and i.gesture == 0)
+                                              or (isinstance(i, VoiceInput) and i.command == 0))]  # fmt: skip
+    seen = [id(i) for w in windows for i in (*w.gestures, *w.voices)]
+    assert sorted(seen) == sorted(kept)  # none lost, none twice, no empty input
+    for before, after in zip(windows, windows[1:], strict=False):
+        assert after.open_s >= before.end_s and after.index == before.index + 1
+    for w in windows:
+        assert w.end_s == pytest.approx(w.open_s + W)
+        assert w.closed_s >= w.end_s + grace_s or w.closed_s == 100.0
+        members = (*w.gestures, *w.voices)
+        assert members and all(m.stamp_s < w.end_s for m in members)
+        assert w.tensor == encode_tensor(list(w.gesture_ids), list(w.voice_ids))[0]
+        assert any(w.tensor)

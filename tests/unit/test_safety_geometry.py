@@ -10,15 +10,21 @@ from hypothesis.extra.numpy import arrays
 
 from cellctl.safety.geometry import capsule_pairs, closest_points_segments
 
-N_SAMPLES = 1501
-STEP = 1.0 / (N_SAMPLES - 1)
+N_SAMPLES = 2001
+
+
+def point_segment(points: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Exact distance of each point to the segment q0→q1 (projection, clamped)."""
+    d = q1 - q0
+    den = float(d @ d)
+    t = np.zeros(len(points)) if den == 0.0 else np.clip((points - q0) @ d / den, 0.0, 1.0)
+    return np.linalg.norm(points - (q0 + t[:, None] * d), axis=1)
 
 
 def brute_force(p0, p1, q0, q1) -> float:
+    """Sample the first segment densely; the distance to the second is exact for each sample."""
     u = np.linspace(0.0, 1.0, N_SAMPLES)
-    p = p0 + u[:, None] * (p1 - p0)
-    q = q0 + u[:, None] * (q1 - q0)
-    return float(np.sqrt(((p[:, None, :] - q[None, :, :]) ** 2).sum(-1)).min())
+    return float(point_segment(p0 + u[:, None] * (p1 - p0), q0, q1).min())
 
 
 def check_pair(p0, p1, q0, q1):
@@ -28,10 +34,11 @@ def check_pair(p0, p1, q0, q1):
     np.testing.assert_allclose(c_q, q0 + mu * (q1 - q0), atol=1e-12)
     assert abs(np.linalg.norm(c_q - c_p) - dist) < 1e-12
     reference = brute_force(p0, p1, q0, q1)
-    # The sampled minimum is an upper bound, within one sample spacing of the true distance.
-    slack = STEP * (np.linalg.norm(p1 - p0) + np.linalg.norm(q1 - q0))
+    # The sampled minimum is an upper bound, within one sample spacing (times |p1 − p0|) of the truth.
     assert dist <= reference + 1e-12
-    assert dist >= reference - slack
+    assert dist >= reference - np.linalg.norm(p1 - p0) / (N_SAMPLES - 1) - 1e-12
+    # and the exact point-segment distance at our own closest point agrees
+    assert abs(point_segment(c_p[None], q0, q1)[0] - dist) < 1e-9
     return dist
 
 
