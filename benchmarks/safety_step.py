@@ -127,6 +127,8 @@ def main() -> int:
             b_k = np.abs(a_k) + 0.1
             print(row("  of which the LP (104 rows)",
                       timed(lambda i, a_k=a_k, b_k=b_k: solve_closed_form(a_k[i], b_k[i]), n)))
+    x6 = np.ones(6)
+    print(row("reference: one small numpy op (a*b)", timed(lambda i: x6 * x6, n)))
     alphas = {k: np.array([r.alpha for r in v]) for k, v in results.items()}
     kinds = {}
     for r in results["closed_form"]:

@@ -400,6 +400,8 @@ class Participant:
         self._abort_intrusion = False
         self._current_part = 0
         self._view: CellView | None = None
+        self._running_key = ""
+        self._refilled: set[int] = set()
 
     # ------------------------------------------------------------------ time and body
     def _t(self, now_s: float) -> float:
@@ -459,12 +461,13 @@ class Participant:
             if due:
                 first = min(due, key=lambda r: r.due_s)
                 self._queue.remove(first)
+                self._running_key = first.key or first.kind
                 self._reaction = self._react(first)
                 self._reaction_wait = None
         if self._reaction is not None:
             self._reaction_wait = self._advance(self._reaction, self._reaction_wait, view, dt)
             if self._reaction_wait is None:
-                self._reaction = None
+                self._reaction, self._running_key = None, ""
                 self._restore_main_pose()
             return
         if self._main is not None:
@@ -497,7 +500,7 @@ class Participant:
             self._queue.insert(0, _Reaction(self._now, "settle", {"s": duration}))
 
     def _schedule(self, kind: str, delay_s: float, key: str = "", **data: Any) -> None:
-        if key and any(r.key == key for r in self._queue):
+        if key and (key == self._running_key or any(r.key == key for r in self._queue)):
             return
         self._queue.append(_Reaction(self._now + delay_s, kind, data, key))
 
@@ -706,7 +709,8 @@ class Participant:
         if cid.startswith("task:missing"):
             if self.rng.random() < self.params.comply_probability:
                 self._say("AMAZON.YesIntent")
-                yield from self._refill(_Reaction(self._now, "refill", {}))
+                self._running_key = "refill"
+                yield from self._refill(_Reaction(self._now, "refill", {"force": True}))
             else:
                 self._say("AMAZON.NoIntent")
             return
@@ -744,6 +748,9 @@ class Participant:
         if view is not None and view.task.get("waiting_for") != "refill" and not r.data.get("force"):
             return
         index = min(step, len(self.part_bins) - 1)
+        if index in self._refilled:
+            return  # already put one there (the robot has not looked again yet)
+        self._refilled.add(index)
         bin_name, part = self.part_bins[index], self.parts[index]
         shelf = SHELF_B if self.bins[bin_name][1] < 0 else SHELF_A
         at_shelf = Pose(*shelf).facing(shelf[0] + 1.0, shelf[1])

@@ -267,8 +267,8 @@ class VirtualCell:
                                   seed=seed * 1000 + participant_params.participant)
         steps = self.scenario.steps
         self.participant = Participant(
-            participant_params, plans, t0_s=t0,
-            areas={k: tuple(v) for k, v in cfg.task.areas.items()}, bins={k: tuple(v) for k, v in cfg.task.bins.items()},
+            participant_params, plans, t0_s=t0, areas={k: tuple(v) for k, v in cfg.task.areas.items()},
+            bins={k: tuple(v) for k, v in cfg.task.bins.items()},
             parts=[s.part for s in steps], part_bins=[s.bin for s in steps], inventory=self.inventory,
             voice=voice, gestures=gestures, rate_hz=cfg.human.sim_rate_hz, seed=seed, mode=mode,
         )  # fmt: skip

@@ -212,6 +212,10 @@ class Kinematics:
         self._end_bodies = np.array(self._bodies * 2)
         self._poses = np.zeros((7, 4, 4))  # joint placements; [0] is the fixed base
         self._poses[0] = np.eye(4)
+        # Pinocchio hands out references into its Data: fetch them once (indexing costs more than
+        # the read). They stay valid and current for the life of self._data.
+        self._joint_poses = [self._data.oMi[i] for i in range(1, 7)]
+        self._world_jac = self._data.J
         # Joint j moves a capsule on body b iff j <= b: mask the Jacobian columns.
         self._mask = (np.arange(1, 7)[None, :] <= np.array(self._bodies)[:, None])[:, None, :].astype(float)
 
@@ -240,12 +244,11 @@ class Kinematics:
         batched product for all end points, one masked product per Jacobian half.
         """
         pin.computeJointJacobians(self._pm, self._data, np.asarray(q, dtype=float))  # runs FK too
-        oMi = self._data.oMi
         poses = self._poses
-        poses[1:] = [oMi[i].homogeneous for i in range(1, 7)]
+        poses[1:] = [pose.homogeneous for pose in self._joint_poses]
         ends = (poses[self._end_bodies, :3] @ self._ends_local_h).reshape(-1, 3)  # (2n, 3), fresh, contiguous
         n = self._n_caps
-        world_jac = self._data.J  # spatial Jacobian at the world origin, WORLD frame
+        world_jac = self._world_jac  # spatial Jacobian at the world origin, WORLD frame (live view)
         return CapsuleState(
             a_m=ends[:n],
             b_m=ends[n:],

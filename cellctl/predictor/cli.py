@@ -158,7 +158,7 @@ def main(args: argparse.Namespace) -> int:
             print("cellctl predict: --actual needs a scenario that starts at s = 0", file=sys.stderr)
             return 2
         started = time.perf_counter()
-        duration, _run, _tid = actual_run(scenario, config, max_s=3.0 * table.s_end + 30.0)
+        duration, _run, _tid = actual_run(scenario, config, max_s=3.0 * table.s_end + 10.0)
         actual = {"duration_s": duration, "wall_s": time.perf_counter() - started}
     rows = _timeline_rows(result, args.every)
     out = {

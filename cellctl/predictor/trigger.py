@@ -62,14 +62,19 @@ class TriggerRule:
         """Steps at a constant α (0 or 1) after which :meth:`fires` first holds (a large int if never)."""
         threshold = self.loss_threshold_s(t_rem_s)
         if self.check == "projected":
-            gap, rate = threshold - delay_s, (1.0 - alpha) * dt_s
+            x0, rate = delay_s, (1.0 - alpha) * dt_s
         else:
-            gap, rate = threshold - (t_virt_s - t_rem_s), dt_s
-        if gap < 0.0:
+            x0, rate = t_virt_s - t_rem_s, dt_s
+        if x0 > threshold:
             return 0
         if rate <= 0.0:
             return 1 << 62
-        return int(math.floor(gap / rate)) + 1
+        n = max(0, int(math.floor((threshold - x0) / rate)))
+        while n > 0 and x0 + (n - 1) * rate > threshold:  # rounding, both ways
+            n -= 1
+        while not x0 + n * rate > threshold:
+            n += 1
+        return n
 
     def lead_ok(self, slowdown_in_s: float) -> bool:
         return slowdown_in_s <= self.max_lead_s

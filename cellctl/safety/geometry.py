@@ -115,16 +115,17 @@ def pair_core(p0: np.ndarray, p1: np.ndarray, side: HumanSide, inv_len_sq: np.nd
     # One product for all dot products: rows û1, d1, p0 against columns d2, q0, û2.
     m = np.concatenate((u1, d1, p0)) @ side.y_t
     b_chk = m[:n_r, :n_h]  # û1·d2
-    s_q0 = m[:n_r, n_h : 2 * n_h] - np.einsum("ik,ik->i", u1, p0)[:, None]  # û1·(q0 − p0)
+    s_q0 = m[:n_r, n_h : 2 * n_h] - (u1[:, None, :] @ p0[:, :, None])[:, 0]  # û1·(q0 − p0)
     b_hat = m[n_r : 2 * n_r, 2 * n_h :]  # d1·û2
     f_hat = m[2 * n_r :, 2 * n_h :] - side.g0  # û2·(p0 − q0)
-    s0 = ((b_chk * f_hat + s_q0) / np.maximum(1.0 - b_hat * b_chk, _TINY)).clip(0.0, 1.0)
-    mu = (s0 * b_hat + f_hat).clip(0.0, 1.0)
-    lam = (mu * b_chk + s_q0).clip(0.0, 1.0)
+    # np.minimum(np.maximum(...)) is cheaper than .clip at this size.
+    s0 = np.minimum(np.maximum((b_chk * f_hat + s_q0) / np.maximum(1.0 - b_hat * b_chk, _TINY), 0.0), 1.0)
+    mu = np.minimum(np.maximum(s0 * b_hat + f_hat, 0.0), 1.0)
+    lam = np.minimum(np.maximum(mu * b_chk + s_q0, 0.0), 1.0)
     c_robot = p0[:, None, :] + lam[:, :, None] * d1[:, None, :]
     c_human = side.q0 + mu[:, :, None] * side.d2
     diff = c_human - c_robot
-    return lam, mu, c_robot, c_human, diff, np.sqrt(np.einsum("rhk,rhk->rh", diff, diff))
+    return lam, mu, c_robot, c_human, diff, np.sqrt((diff * diff).sum(axis=2))
 
 
 def capsule_pairs(a_m, b_m, r_robot, ha_m, hb_m, r_human) -> PairGeometry:

@@ -44,6 +44,7 @@ from cellctl.safety.ssm import INSIDE, SsmParams, speed_bound
 LIMITED_BY = ("none", "ssm", "velocity", "acceleration", "human_invalid", "protective_stop", "solver_error")
 TANGENTIAL_TOL_M_S = 1e-9  # J_ri·d above −this counts as approaching or tangential
 _COINCIDENT_M = 1e-12
+_TINY_DIV = 1e-290  # stands in for a zero joint velocity in a division; |b| ≤ 1e18 stays finite
 
 # w × p as (w ⊗ p).reshape(9) @ _LEVI_CIVITA: one product instead of np.cross (slow at this size).
 _LEVI_CIVITA = np.zeros((9, 3))
@@ -127,10 +128,11 @@ class SafetyScaler:
         lim = model.limits
         dt = params.t_ctrl_s
         qd_max = np.asarray(lim.qd_max_rad_s, dtype=float)
+        if not (qd_max > 0.0).all() or not (np.asarray(lim.qdd_max_rad_s2) > 0.0).all():
+            raise ValueError("joint velocity and acceleration limits must be > 0 for the scaling LP")
         qdd_dt = np.asarray(lim.qdd_max_rad_s2, dtype=float) * dt
         self._qdd_dt = qdd_dt
-        self._qd_max_list = qd_max.tolist()
-        self._qdd_list = (qdd_dt / dt).tolist()  # b of the acceleration rows before the q̇ term
+        self._qd_max = qd_max
         self._inv_dt = 1.0 / dt
         # Joint rows as gathers of d and q̇: a = d[idx]·a_scale, b = b_const + q̇[idx]·b_scale.
         self._idx = np.tile(np.arange(6), 4)
@@ -201,10 +203,8 @@ class SafetyScaler:
         if human.n_parts == 0:
             return self._solve(qd, d, None)
         pairs = self._pairs(caps, d, human)
-        if math.isnan(pairs.approach.ravel() @ pairs.approach.ravel() + pairs.sep.ravel() @ pairs.sep.ravel()) or (
-            np.isnan(pairs.v_lim).any()
-        ):
-            return self._error("NaN in the pair geometry or bounds")
+        if math.isnan(pairs.approach.ravel() @ pairs.sep.ravel()):  # v_lim is never NaN (speed_bound)
+            return self._error("NaN in the pair geometry")
         return self._decide(qd, d, pairs)
 
     def pair_rows(self, q_rad, qd_path_rad_s, human: HumanState) -> PairRows:
@@ -315,64 +315,56 @@ class SafetyScaler:
     def _solve_closed_form(self, qd: np.ndarray, d: np.ndarray, pairs: _Pairs | None) -> ScalingResult:
         """The closed form of :func:`closed_form_rows` on the same rows, grouped for speed.
 
-        SSM rows in numpy (one pass), the 24 joint rows as floats, in the same row order so that
-        ties bind the same row. At this point no SSM row has ``a ≈ 0`` with ``b < 0`` (that is a
-        protective stop), and rows with ``v_lim < 0`` are receding, so they only give lower bounds.
+        SSM rows in one numpy pass, the 24 joint rows in another; SSM wins ties. At this point no SSM
+        row has ``a ≈ 0`` with ``b < 0`` (that is a protective stop), and rows with ``v_lim < 0`` are
+        receding, so they only give lower bounds.
         """
         u_ssm, pair, l_ssm = math.inf, -1, 0.0
         if pairs is not None:
             a = pairs.approach
-            pos = a > ZERO_ROW_TOL
-            upper = np.where(pos, pairs.v_lim / np.where(pos, a, 1.0), np.inf)
-            pair = int(upper.argmin())
-            u_ssm = float(upper.flat[pair])
-            if pairs.v_min < 0.0:
+            if pairs.v_min >= 0.0:
+                # Every b ≥ 0: rows with a ≤ tol give b/tol, huge (or 0 for b = 0, conservatively).
+                upper = pairs.v_lim / np.maximum(a, ZERO_ROW_TOL)
+            else:
+                pos = a > ZERO_ROW_TOL
+                upper = np.where(pos, pairs.v_lim / np.where(pos, a, 1.0), np.inf)
                 neg = a < -ZERO_ROW_TOL
                 lower = np.where(neg, pairs.v_lim / np.where(neg, a, 1.0), -np.inf)
                 l_ssm = float(lower.flat[lower.argmax()])
-        u_vel, row_vel, l_vel, u_acc, row_acc, l_acc, acc_zero_ok = self._joint_bounds(qd.tolist(), d.tolist())
-        # U over all rows, first row in order SSM, velocity, acceleration on ties.
+            pair = int(upper.argmin())
+            u_ssm = float(upper.flat[pair])
+        # Joint rows, scaled by t_ctrl: ±d_j·α ≤ q̇max_j and ±(d_j·α − q̇_j) ≤ q̈max_j·t_ctrl. A joint
+        # with d_j ≈ 0 divides by ±1e-290: its bounds go to ±huge with the signs that make the row hold
+        # (|q̇_j| ≤ q̈max_j·t_ctrl) or fail, exactly like a zero row of the general form.
+        abs_d = np.maximum(np.abs(d), _TINY_DIV)
+        d_safe = np.copysign(abs_d, d)
+        r1 = (self._qdd_dt + qd) / d_safe
+        r2 = (qd - self._qdd_dt) / d_safe
+        u_vel_all = self._qd_max / abs_d
+        u_acc_all = np.maximum(r1, r2)
+        lows = np.minimum(r1, r2)
+        l_acc = float(lows[lows.argmax()])
+        k_vel = int(u_vel_all.argmin())
+        k_acc = int(u_acc_all.argmin())
+        u_vel = float(u_vel_all[k_vel])
+        u_acc = float(u_acc_all[k_acc])
+        u_joint, joint_kind = (u_vel, "velocity") if u_vel <= u_acc else (u_acc, "acceleration")
+        # U over all rows, SSM first on ties.
         u, kind, row = 1.0, "none", -1
-        candidates = ((u_ssm, "ssm", pair), (u_vel, "velocity", row_vel), (u_acc, "acceleration", row_acc))
-        for value, name, index in candidates:
-            if value < u:
-                u, kind, row = value, name, index
-        lower = max(l_ssm, l_vel, l_acc)
-        if lower <= u and u >= 0.0 and acc_zero_ok:
-            return self._make(u, kind, True, False, pairs, row if kind == "ssm" else -1, _REASONS[kind])
+        if u_ssm < u:
+            u, kind, row = u_ssm, "ssm", pair
+        if u_joint < u:
+            u, kind, row = u_joint, joint_kind, -1
+        if max(l_ssm, l_acc) <= u and u >= 0.0:
+            return self._make(u, kind, True, False, pairs, row, _REASONS[kind])
         # Infeasible: the SSM (and velocity) rows win over the acceleration rows.
         u_hard, kind, row = 1.0, "none", -1
-        for value, name, index in ((u_ssm, "ssm", pair), (u_vel, "velocity", row_vel)):
-            if value < u_hard:
-                u_hard, kind, row = value, name, index
-        hard_ok = max(l_ssm, l_vel) <= u_hard and u_hard >= 0.0
+        if u_ssm < u_hard:
+            u_hard, kind, row = u_ssm, "ssm", pair
+        if u_vel < u_hard:
+            u_hard, kind, row = u_vel, "velocity", -1
+        hard_ok = l_ssm <= u_hard and u_hard >= 0.0
         return self._infeasible(max(0.0, u_hard), kind, row, hard_ok, pairs)
-
-    def _joint_bounds(self, qd: list[float], d: list[float]):
-        """U, binding row and L of the velocity and of the acceleration rows (same rows as the PIQP path)."""
-        inv_dt = self._inv_dt
-        u_vel = u_acc = math.inf
-        row_vel = row_acc = -1
-        l_vel = l_acc = 0.0
-        zero_ok = True
-        for j, (dj, vj, vmax, acc) in enumerate(zip(d, qd, self._qd_max_list, self._qdd_list, strict=True)):
-            for sign, offset in ((1.0, 0), (-1.0, 6)):
-                a = dj * sign  # velocity row: ±d_j·α ≤ q̇max_j
-                if a > ZERO_ROW_TOL:
-                    if vmax / a < u_vel:
-                        u_vel, row_vel = vmax / a, offset + j
-                elif a < -ZERO_ROW_TOL:
-                    l_vel = max(l_vel, vmax / a)
-                a = dj * (sign * inv_dt)  # acceleration row: ±(d_j·α − q̇_j)/t_ctrl ≤ q̈max_j
-                b = acc + vj * (sign * inv_dt)
-                if a > ZERO_ROW_TOL:
-                    if b / a < u_acc:
-                        u_acc, row_acc = b / a, 12 + offset + j
-                elif a < -ZERO_ROW_TOL:
-                    l_acc = max(l_acc, b / a)
-                elif b < 0.0:
-                    zero_ok = False
-        return u_vel, row_vel, l_vel, u_acc, row_acc, l_acc, zero_ok
 
     def _infeasible(self, alpha: float, kind: str, row: int, hard_ok: bool, pairs: _Pairs | None) -> ScalingResult:
         reason = "infeasible: acceleration rows dropped, SSM wins" + ("" if hard_ok else " (SSM rows conflict)")

@@ -50,12 +50,12 @@ def test_shipped_model_reaches_95_percent_on_held_out_synthetic_gestures(model):
 
 FAILURE_MODES = {
     # name: (augment, transform of each clip, minimum window accuracy)
-    "R1 double jitter and noise": (replace(Augment(), noise=2.0), None, 0.93),
-    "R2 long runs of missing hands": (replace(Augment(), hand_dropout=4.0), None, 0.93),
-    "R2 hands never detected": (Augment(), _no_hands, 0.85),
-    "R4 left/right hand swaps": (replace(Augment(), swap_prob=1.0), None, 0.95),
-    "R4 mirrored camera": (Augment(), lambda c: _with_sequence(c, mirror_sequence(c.sequence)), 0.95),
-    "R5 heavy occlusion": (replace(Augment(), occlusion=2.5), None, 0.93),
+    "R1 double jitter and noise": (replace(Augment(), noise=2.0), None, 0.95),
+    "R2 long runs of missing hands": (replace(Augment(), hand_dropout=4.0), None, 0.95),
+    "R2 hands never detected": (Augment(), _no_hands, 0.9),
+    "R4 left/right hand swaps": (replace(Augment(), swap_prob=1.0), None, 0.97),
+    "R4 mirrored camera": (Augment(), lambda c: _with_sequence(c, mirror_sequence(c.sequence)), 0.97),
+    "R5 heavy occlusion": (replace(Augment(), occlusion=2.5), None, 0.95),
     "R7 15 fps source": (replace(Augment(), fps_range=(15.0, 15.0)), None, 0.95),
     "R7 30 fps source": (replace(Augment(), fps_range=(30.0, 30.0)), None, 0.95),
     "R12 left-handed": (replace(Augment(), left_handed_prob=1.0), None, 0.95),
@@ -93,8 +93,8 @@ def test_idle_motion_false_positive_rate_is_bounded(model):
     """R8: idle and "doing something else" motion, 20 clips of every idle activity mix."""
     clips = [make_clip(GestureId.NO_GESTURE, rng_for(17, "test", i), SCENE) for i in range(20)]
     score = score_events(model, clips, CONFIG)
-    assert score.idle_clips_with_event <= 2
-    assert score.false_events_per_min <= 3.0
+    assert score.idle_clips_with_event <= 1
+    assert score.false_events_per_min <= 1.5
 
 
 def test_stop_is_recognised_soon_after_the_hand_is_up(model):

@@ -69,10 +69,10 @@ def _person(x, y):
                                0.0, velocity_m_s=np.array([[-0.4, 0.1, 0.0], [-0.4, 0.1, 0.0]]))
 
 
-@pytest.mark.parametrize("x", [1.4, 1.9, 2.6])
-def test_a_free_cell_gives_the_alpha_of_the_joint_rows(setup, x):
+@pytest.mark.parametrize(("x", "y"), [(1.4, 0.3), (1.9, 0.3), (2.9, 2.5)])
+def test_a_free_cell_gives_the_alpha_of_the_joint_rows(setup, x, y):
     config, model, path, table = setup
-    human = _person(x, 0.3)
+    human = _person(x, y)
     nobody = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), 0.0)
     free = table.free_cells(human, 0, table.n_cells)
     scaler = SafetyScaler.from_config(model, config)
