@@ -374,7 +374,7 @@ def parse_config(raw: dict[str, Any]) -> CellConfig:
 
 def _build(cls: type, raw: Any, prefix: str) -> Any:
     if not isinstance(raw, dict):
-        raise ConfigError(prefix or "<root>", f"expected a table, got {type(raw).__name__}")
+        raise ConfigError(prefix.rstrip(".") or "<root>", f"expected a table, got {type(raw).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))

@@ -69,6 +69,7 @@ STUCK_ALPHA = 0.1  # "the robot is held" as a person sees it: barely moving
 STUCK_FOR_S = 0.5
 NEAR_M = 1.0  # the robot is "near me" when the safety layer's separation is below this
 MAKE_ROOM_MAX_S = 15.0
+TURN_GAP_S = 2.4  # one command at a time: the next one after the fusion window (2 s) and the robot's reply
 ACTIVE_PHASES = ("to_bin", "carry", "retreat", "home")
 MODE_STREAMS = {"baseline": 1, "proposed": 2}  # separate reaction streams per mode (plans are shared)
 
@@ -402,6 +403,8 @@ class Participant:
         self._view: CellView | None = None
         self._running_key = ""
         self._refilled: set[int] = set()
+        self._last_say_s = -math.inf
+        self._last_command: tuple[str, dict] | None = None
 
     # ------------------------------------------------------------------ time and body
     def _t(self, now_s: float) -> float:
@@ -596,7 +599,16 @@ class Participant:
         yield _Wait(work_s=t)
 
     # ------------------------------------------------------------------ talking and gesturing
-    def _say(self, intent: str, slots: dict[str, str] | None = None) -> str:
+    def _say(self, intent: str, slots: dict[str, str] | None = None, command: bool = True) -> str:
+        """Speak now, or — within ``TURN_GAP_S`` of the last utterance — as soon as the turn is free."""
+        wait = self._last_say_s + TURN_GAP_S - self._now
+        if wait > 0:
+            self._queue.append(_Reaction(self._now + wait, "speak", {"intent": intent, "slots": slots,
+                                                                     "command": command}))
+            return ""
+        self._last_say_s = self._now
+        if command:
+            self._last_command = (intent, dict(slots or {}))
         reply = self.voice.say(intent, slots)
         self.note("say", f"{intent} {slots or ''} -> {reply[:80]}")
         return reply
@@ -625,6 +637,10 @@ class Participant:
 
     def _on_prompt(self, prompt: dict) -> None:
         if prompt.get("kind") == "inform":
+            if str(prompt.get("correlation_id") or "").startswith("fusion:") and self._last_command is not None:
+                # fusion did not understand ("... Please say it again."): repeat the command, in words
+                self.note("heard", str(prompt.get("text", ""))[:100])
+                self._schedule("repeat", self._reaction_s(), key="repeat")
             return
         words = len(str(prompt.get("text", "")).split())
         delay = min(words, GIST_WORDS) / WORDS_PER_S + self._reaction_s()
@@ -682,6 +698,7 @@ class Participant:
             "settle": self._settle, "answer": self._answer, "make_room": self._make_room,
             "destination": self._destination, "refill": self._refill, "go": self._say_go,
             "status": self._ask_status, "point": self._point, "stop_gesture": self._stop_gesture,
+            "speak": self._speak, "repeat": self._repeat,
         }[r.kind]  # fmt: skip
         return handler(r)
 
@@ -699,20 +716,20 @@ class Participant:
         if dialog in ("MoveAway", "RobotStoppedScaling", "ObstacleDetected"):
             if self.rng.random() < self.params.comply_probability:
                 self.note("comply", f"making room ({dialog})")
-                self._say("AMAZON.YesIntent")
+                self._say("AMAZON.YesIntent", command=False)
                 room = _Reaction(self._now, "make_room", {"trajectory_id": prompt.get("trajectory_id")})
                 yield from self._make_room(room)
             else:
                 self.note("decline", f"staying ({dialog})")
-                self._say("UserCantMoveIntent")
+                self._say("UserCantMoveIntent", command=False)
             return
         if cid.startswith("task:missing"):
             if self.rng.random() < self.params.comply_probability:
-                self._say("AMAZON.YesIntent")
+                self._say("AMAZON.YesIntent", command=False)
                 self._running_key = "refill"
                 yield from self._refill(_Reaction(self._now, "refill", {"force": True}))
             else:
-                self._say("AMAZON.NoIntent")
+                self._say("AMAZON.NoIntent", command=False)
             return
         if kind == "elicit":
             step = int(self._view.task.get("step", 0)) if self._view else 0
@@ -720,10 +737,10 @@ class Participant:
             if expected and area not in expected:
                 area = expected[0]
             self.said_destination.add(step)
-            self._say("PlaceObjectIntent", {"area": area})
+            self._say("PlaceObjectIntent", {"area": area}, command=False)
             return
         if kind == "confirm":
-            self._say("AMAZON.YesIntent" if "yes" in expected or not expected else "AMAZON.NoIntent")
+            self._say("AMAZON.YesIntent" if "yes" in expected or not expected else "AMAZON.NoIntent", command=False)
 
     def _make_room(self, r: _Reaction) -> Activity:
         self._abort_intrusion = True
@@ -771,19 +788,35 @@ class Participant:
         yield _Wait(work_s=t)
         self._say("CanGoIntent")
 
+    def _speak(self, r: _Reaction) -> Activity:
+        self._say(r.data["intent"], r.data.get("slots"), command=bool(r.data.get("command", True)))
+        yield from ()
+
+    def _repeat(self, r: _Reaction) -> Activity:
+        intent, slots = self._last_command
+        if intent == "PlaceObjectIntent" and slots.get("area") in ("there", "here"):
+            step = int(self._view.task.get("step", 0)) if self._view else 0
+            slots = {"area": self.plans[min(step, len(self.plans) - 1)].area}  # now in words
+        self.counters["repeated"] += 1
+        self._say(intent, slots)
+        yield from ()
+
     def _say_go(self, r: _Reaction) -> Activity:
         if self._view is not None and self._view.task.get("waiting_for") == "go":
             self._say("CanGoIntent")
         yield from ()
 
     def _ask_status(self, r: _Reaction) -> Activity:
-        self._say("StatusIntent")
+        self._say("StatusIntent", command=False)
         yield from ()
 
     def _point(self, r: _Reaction) -> Activity:
         from cellctl.messages import GestureId
 
         area = r.data["area"]
+        wait = self._last_say_s + TURN_GAP_S - self._now
+        if wait > 0:
+            yield _Wait(work_s=wait)  # the previous command's turn first
         here = self._pose_now()
         hold0, hold1 = self.gestures.perform(GestureId.POINT_AT, self._now, (here.x_m, here.y_m), area=area)
         yield _Wait(work_s=max(0.0, hold0 - self._now))
@@ -793,6 +826,7 @@ class Participant:
         pointing = reach(here, "right", tuple(shoulder + 0.6 * direction), self.body)
         self._go(pointing, 0.3)
         yield _Wait(work_s=0.3)
+        self._last_say_s = -math.inf  # the words belong to the gesture: said now
         self._say("PlaceObjectIntent", {"area": "there"})
         yield _Wait(work_s=max(0.0, hold1 - self._now))
         self._go(here, 0.4)

@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--val-clips-per-class", type=int, default=60, help="synthetic validation clips per class")
     p.add_argument("--windows-per-clip", type=int, default=4)
     p.add_argument("--epochs", type=int, default=60, help="maximum epochs")
-    p.add_argument("--patience", type=int, default=8, help="early stopping: epochs without a better validation loss")
+    p.add_argument("--patience", type=int, default=10, help="early stopping: epochs without a better validation loss")
+    p.add_argument("--idle-factor", type=int, default=2, help="idle (NO_GESTURE) clips per gesture clip")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate")
     p.add_argument("--seed", type=int, default=0)
@@ -95,12 +96,14 @@ def _train(args: argparse.Namespace, config) -> int:
     from cellctl.gestures.synthetic import Scene
     from cellctl.gestures.train import TrainSettings, train_and_save
 
-    for name in ("clips_per_class", "val_clips_per_class", "epochs", "patience", "batch_size", "threads"):
+    for name in ("clips_per_class", "val_clips_per_class", "epochs", "patience", "batch_size", "threads",
+                 "idle_factor"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
     settings = TrainSettings(
         clips_per_class=args.clips_per_class, val_clips_per_class=args.val_clips_per_class,
-        windows_per_clip=args.windows_per_clip, epochs=args.epochs, patience=args.patience,
+        windows_per_clip=args.windows_per_clip, idle_factor=args.idle_factor, epochs=args.epochs,
+        patience=args.patience,
         batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed, threads=args.threads,
         recorded=tuple(args.recorded),
     )

@@ -105,11 +105,13 @@ def _subsample(x: np.ndarray, y: np.ndarray, gesture: int, per_clip: int, rng: n
 
 
 def synthetic_clips(
-    clips_per_class: int, seed: int, purpose: str, scene: Scene, augment: Augment | None = None
+    clips_per_class: int, seed: int, purpose: str, scene: Scene, augment: Augment | None = None,
+    idle_factor: int = 1,
 ) -> Iterable[Clip]:
-    """``clips_per_class`` clips of every gesture class, from the ``(seed, purpose)`` streams."""
+    """``clips_per_class`` clips of every gesture class (``idle_factor`` times as many idle clips)."""
     for g in GestureId:
-        for i in range(clips_per_class):
+        n = clips_per_class * (idle_factor if g == GestureId.NO_GESTURE else 1)
+        for i in range(n):
             yield make_clip(g, rng_for(seed, purpose, int(g) * 1_000_000 + i), scene, augment)
 
 
@@ -122,18 +124,20 @@ def synthetic_windows(
     *,
     augment: Augment | None = None,
     windows_per_clip: int = 4,
-    progress: bool = False,
+    idle_factor: int = 1,
 ) -> Windows:
-    """A class-balanced window set from freshly generated clips."""
+    """A window set from freshly generated clips; idle clips give 1.5x ``windows_per_clip`` each.
+
+    Idle motion is far more varied than any gesture, so training uses ``idle_factor`` = 2.
+    """
     rng = rng_for(seed, purpose, 999_999_999)
     parts = []
-    for k, clip in enumerate(synthetic_clips(clips_per_class, seed, purpose, scene, augment)):
+    clips = synthetic_clips(clips_per_class, seed, purpose, scene, augment, idle_factor)
+    for k, clip in enumerate(clips):
         x, y = clip_windows(clip, spec)
         per_clip = windows_per_clip + (windows_per_clip // 2 if clip.gesture == GestureId.NO_GESTURE else 0)
         x, y = _subsample(x, y, int(clip.gesture), per_clip, rng)
         parts.append(Windows(x, y, np.full(len(y), k, np.int64)))
-        if progress and (k + 1) % max(1, clips_per_class) == 0:
-            print(f"  generated {k + 1}/{4 * clips_per_class} clips", flush=True)
     return Windows.concat(parts) if parts else Windows.empty(spec)
 
 

@@ -155,24 +155,28 @@ def encode_arrays(
     hands, present = assign_hands(pose_xyz, pose_visible, hands_xyz, hands_present)
     origin, axes, scale, valid = body_frames(pose_xyz, pose_visible, up)
     n = len(pose_xyz)
-    out = np.zeros((n, FEATURE_SIZE), dtype=np.float64)
+    wrists = hands[:, :, H_WRIST]  # (T, 2, 3)
+    # Every vector to express in the body axes, rotated at once: 15 pose landmarks and 2 hand wrists
+    # relative to the shoulder centre, 2 x 20 hand landmarks relative to their wrist.
+    vectors = np.concatenate([pose_xyz[:, _POSE_SEL] - origin[:, None, :], wrists - origin[:, None, :],
+                              (hands[:, :, 1:] - wrists[:, :, None, :]).reshape(n, -1, 3)], axis=1)
+    body = _in_axes(axes, vectors)
+    hand_scale = _norm3(hands[:, :, H_MIDDLE_MCP] - wrists)  # (T, 2)
+    hand_ok = present & valid[:, None] & (hand_scale > 1e-6)  # (T, 2)
+    pose_ok = pose_visible[:, _POSE_SEL] & valid[:, None]  # (T, 15)
 
-    vis = pose_visible[:, _POSE_SEL] & valid[:, None]
-    rel = _in_axes(axes, pose_xyz[:, _POSE_SEL] - origin[:, None, :]) / scale[:, None, None]
-    out[:, : 3 * _N_POSE_F] = np.where(vis[..., None], rel, 0.0).reshape(n, -1)
-    out[:, 3 * _N_POSE_F : 4 * _N_POSE_F] = vis
-
+    out = np.empty((n, FEATURE_SIZE), dtype=np.float64)
+    k = _N_POSE_F
+    out[:, : 3 * k] = (body[:, :k] * (pose_ok / scale[:, None])[..., None]).reshape(n, -1)
+    out[:, 3 * k: 4 * k] = pose_ok
+    shapes = body[:, k + 2:].reshape(n, 2, N_HAND - 1, 3)
     for side in (0, 1):
-        base = 4 * _N_POSE_F + side * _HAND_BLOCK
-        wrist = hands[:, side, H_WRIST]
-        hand_scale = _norm3(hands[:, side, H_MIDDLE_MCP] - wrist)
-        ok = present[:, side] & valid & (hand_scale > 1e-6)
+        base = 4 * k + side * _HAND_BLOCK
+        ok = hand_ok[:, side]
         out[:, base] = ok
-        pos = _in_axes(axes, (wrist - origin)[:, None, :])[:, 0] / scale[:, None]
-        out[:, base + 1 : base + 4] = np.where(ok[:, None], pos, 0.0)
-        shape = _in_axes(axes, hands[:, side, 1:] - wrist[:, None, :])
-        shape /= np.maximum(hand_scale, 1e-6)[:, None, None]
-        out[:, base + 4 : base + _HAND_BLOCK] = np.where(ok[:, None, None], shape, 0.0).reshape(n, -1)
+        out[:, base + 1: base + 4] = body[:, k + side] * (ok / scale)[:, None]
+        factor = ok / np.maximum(hand_scale[:, side], 1e-6)
+        out[:, base + 4: base + _HAND_BLOCK] = (shapes[:, side] * factor[:, None, None]).reshape(n, -1)
     return np.clip(out, -FEATURE_CLIP, FEATURE_CLIP).astype(np.float32)
 
 

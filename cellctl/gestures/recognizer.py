@@ -1,13 +1,16 @@
 """Live gesture recognition: frames in, one at a time; debounced :class:`~cellctl.messages.GestureEvent` out.
 
-Per frame: the frame is encoded (the same encoder as training), the resampler decides how many model
-ticks it fills (the model's rate, R7), the feature row enters a sliding window of the model's length,
-and on every tick with a full window the classifier runs. A class counts when its probability is at
+Per frame: the resampler decides how many model ticks the frame fills (the model's rate, R7); a frame
+that fills any is encoded (the same encoder as training) and its row enters a sliding window of the
+model's length; with the window full, the classifier runs once. A class counts when its probability is at
 least ``gestures.confidence_threshold`` and it is not NO_GESTURE; it becomes an event after
 ``gestures.debounce_windows`` consecutive agreeing windows. A held gesture is reported again every
 ``gestures.repeat_s`` (and a point-at again when its area changes); after a window without it, the
 next occurrence is a new event. Gestures made while the shoulder centre is outside the operator zone
-are ignored (R12). A POINT_AT event carries the filtered point-at area and its angular uncertainty.
+are ignored (R12). A POINT_AT event carries the filtered point-at area and its angular uncertainty;
+the point-at filter runs only while the classifier's top class is POINT_AT (or a point-at is active),
+over the last ``gestures.pointing_filter_frames`` frames, and keeps its area through a brief loss of
+the arm.
 
 The process that runs this owns torch; the control loop never imports this module.
 """
@@ -70,6 +73,9 @@ class GestureRecognizer:
         self._resampler = Resampler(model.spec.rate_hz, self.settings.max_frame_gap_s)
         self._rows: deque[np.ndarray] = deque(maxlen=self._window_frames)
         self._filter = PointAtFilter(geometry, pointat) if pointat is not None else None
+        # Frames not yet given to the point-at filter: it runs only while a point-at is (being) recognised,
+        # on the last ``filter_frames`` frames, which is all its median window needs.
+        self._unfiltered: deque[LandmarkFrame] = deque(maxlen=max(1, pointat.filter_frames if pointat else 1))
         self.stats = RecognizerStats()
         self.last_probabilities: np.ndarray | None = None
         self.last_window: np.ndarray | None = None
@@ -93,6 +99,7 @@ class GestureRecognizer:
         """Forget all history (a new person, a new session)."""
         self._resampler.reset()
         self._rows.clear()
+        self._unfiltered.clear()
         if self._filter is not None:
             self._filter.reset()
         self._reset_votes()
@@ -122,11 +129,12 @@ class GestureRecognizer:
             if self.stats.frames > 1:
                 self.stats.restarts += 1
             self._rows.clear()
+            self._unfiltered.clear()
             if self._filter is not None:
                 self._filter.reset()
             self._reset_votes()
         if self._filter is not None and frame.metric:
-            self._filter.update(frame)
+            self._unfiltered.append(frame)
         if ticks == 0:
             return None
         row = self.encode(frame)
@@ -146,7 +154,17 @@ class GestureRecognizer:
             self.stats.outside_zone += 1
             candidate = GestureId.NO_GESTURE
         self.stats.per_class_windows[candidate.name] = self.stats.per_class_windows.get(candidate.name, 0) + 1
+        self._update_pointing(top == GestureId.POINT_AT or self._active == GestureId.POINT_AT)
         return self._vote(candidate, conf, frame.stamp_s)
+
+    def _update_pointing(self, pointing: bool) -> None:
+        if self._filter is None:
+            return
+        if not pointing:
+            self._filter.reset()
+            return
+        while self._unfiltered:
+            self._filter.update(self._unfiltered.popleft())
 
     def _vote(self, candidate: GestureId, conf: float, stamp_s: float) -> GestureEvent | None:
         if candidate == self._streak_class:

@@ -52,7 +52,7 @@ from cellctl.messages import GestureId
 GENERATOR_VERSION = 1
 IDLE_VARIANTS = ("rest", "arms_crossed", "hands_on_hips", "touch_face", "reach", "gesticulate", "wave",
                  "hold_object", "look_watch")
-_IDLE_WEIGHTS = np.array([0.14, 0.10, 0.08, 0.10, 0.17, 0.15, 0.09, 0.09, 0.08])
+_IDLE_WEIGHTS = np.array([0.13, 0.10, 0.08, 0.10, 0.20, 0.14, 0.09, 0.09, 0.07])
 PURPOSES = {"train": 1, "val": 2, "test": 3, "demo": 4}
 
 

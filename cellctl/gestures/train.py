@@ -23,8 +23,9 @@ class TrainSettings:
     clips_per_class: int = 500
     val_clips_per_class: int = 60
     windows_per_clip: int = 4
+    idle_factor: int = 2  # idle clips per gesture clip
     epochs: int = 60
-    patience: int = 8
+    patience: int = 10
     batch_size: int = 128
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
@@ -55,11 +56,12 @@ def _window_spec(model: ModelSpec) -> WindowSpec:
 
 def build_datasets(settings: TrainSettings, scene: Scene, log: Callable[[str], None]) -> tuple[Windows, Windows]:
     spec = _window_spec(settings.model)
-    log(f"generating {settings.clips_per_class} training clips per class (seed {settings.seed}) ...")
+    log(f"generating {settings.clips_per_class} training clips per gesture class and "
+        f"{settings.idle_factor * settings.clips_per_class} idle clips (seed {settings.seed}) ...")
     train = synthetic_windows(settings.clips_per_class, settings.seed, "train", scene, spec,
-                              windows_per_clip=settings.windows_per_clip)
+                              windows_per_clip=settings.windows_per_clip, idle_factor=settings.idle_factor)
     val = synthetic_windows(settings.val_clips_per_class, settings.seed, "val", scene, spec,
-                            windows_per_clip=settings.windows_per_clip)
+                            windows_per_clip=settings.windows_per_clip, idle_factor=settings.idle_factor)
     if settings.recorded:
         rec = recorded_windows(list(settings.recorded), scene.geometry.up_in_sensor, spec)
         log(f"recorded windows: {len(rec)} {rec.counts()}")
@@ -101,6 +103,7 @@ def train_model(
     loss_fn = nn.CrossEntropyLoss(weight=weights, label_smoothing=settings.label_smoothing)
     val_loss_fn = nn.CrossEntropyLoss()
     opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, settings.patience // 3))
     best = (float("inf"), 0, 0.0)
     best_state = {k: v.clone() for k, v in net.state_dict().items()}
     history: list[dict[str, float]] = []
@@ -122,6 +125,7 @@ def train_model(
             correct += int((logits.argmax(1) == y_tr[idx]).sum())
             seen += len(idx)
         val_loss, val_acc = _evaluate(net, x_va, y_va, val_loss_fn)
+        sched.step(val_loss)
         improved = val_loss < best[0] - 1e-4
         if improved:
             best = (val_loss, epoch, val_acc)
@@ -129,7 +133,8 @@ def train_model(
         history.append({"epoch": epoch, "train_loss": total / seen, "train_acc": correct / seen,
                         "val_loss": val_loss, "val_acc": val_acc})
         log(f"epoch {epoch:3d}/{settings.epochs}  train loss {total / seen:.4f} acc {100 * correct / seen:5.1f}%  "
-            f"val loss {val_loss:.4f} acc {100 * val_acc:5.1f}%  {time.perf_counter() - t_epoch:4.1f} s"
+            f"val loss {val_loss:.4f} acc {100 * val_acc:5.1f}%  lr {opt.param_groups[0]['lr']:.1e}  "
+            f"{time.perf_counter() - t_epoch:4.1f} s"
             + ("  *" if improved else ""))
         if epoch - best[1] >= settings.patience:
             log(f"early stop: no better validation loss for {settings.patience} epochs")

@@ -21,6 +21,13 @@ Exact skips (``cutoff = true``), each giving the α the scaler would return:
   the acceleration rows round to α = 1 − 1e-16 or so; α ≥ 1 − ``CRUISE_TOL`` counts as 1.)
 - **free step**: in such a cell off the cruise (recovering from a slowdown) the scaler is called
   with no human parts — the joint rows alone give the same α.
+- **certified cruise**: at α = 1 through cells the table cannot free, a batch of the next K steps
+  (K adaptive, up to ``CERT_MAX_STEPS``) is checked in *one* scaler call: the K configurations'
+  capsules (exact forward kinematics at each s_k) stacked into one :class:`CapsuleState` whose
+  Jacobians are pre-multiplied by each step's q'(s_k) — by the CapsuleState contract the scaler
+  then computes exactly each step's SSM rows — with slack joint rows. α = 1 from that call means
+  every pair row of every step is slack at α = 1 and none triggers a stop, so each step alone
+  gives α = 1; otherwise the steps are evaluated one by one.
 - **fixed point**: α = 0 with q̇_v = 0 and an unchanged latch means the next step has exactly the
   same inputs, hence the same output, until the predicted person changes; those steps are
   counted in one go.
@@ -46,6 +53,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cellctl.kinematics import CapsuleState
 from cellctl.predictor.humans import STAMP_S, HumanForecast
 from cellctl.predictor.table import PathTable
 from cellctl.predictor.trigger import TriggerRule
@@ -56,6 +64,7 @@ _END_EPS_S = 1e-9
 CRUISE_TOL = 1e-9  # α within this of 1 counts as 1 (the acceleration rows at the plan's own limit round)
 DIP_TOL = 1e-6  # α below 1 − this counts as slowed at all
 CRAWL_REENTRY_STEPS = 10
+CERT_MAX_STEPS = 32
 _NOBODY = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), STAMP_S)
 
 
@@ -106,6 +115,8 @@ class ForecastResult:
     steps_skipped: int
     wall_s: float
     steps_crawl: int = 0  # crawl steps taken (each lasting crawl_step_s)
+    steps_certified: int = 0  # steps proven α = 1 by batch certificates
+    certificates: int = 0  # batch certificate calls (each one scaler call)
     fired_at_s: float | None = None  # virtual time at which the rule fired
     timeline: tuple[TimelinePoint, ...] = ()
     extra: dict = field(default_factory=dict)
@@ -117,7 +128,7 @@ class ForecastResult:
 
     @property
     def scaler_calls(self) -> int:
-        return self.steps_evaluated + self.steps_free + self.steps_crawl
+        return self.steps_evaluated + self.steps_free + self.steps_crawl + self.certificates
 
     @property
     def completed(self) -> bool:
@@ -148,6 +159,8 @@ class Forecaster:
         self.cutoff = bool(p.cutoff)
         self.crawl_alpha = float(p.crawl_alpha)
         self.crawl_dt = float(p.crawl_step_s) if p.crawl_step_s > self.dt else 0.0
+        self.cert_scaler = SafetyScaler(model, params, HumanRules.from_config(config.human), "closed_form")
+        self._cert_kin = model.workspace()
         self.crawl_scaler = None
         if self.crawl_dt:
             crawl_params = dataclasses.replace(params, t_ctrl_s=self.crawl_dt)
@@ -187,7 +200,8 @@ class _Pass:
         self.slowdown: Slowdown | None = None
         self.first_dip: Slowdown | None = None
         self.fired_at: float | None = None
-        self.n_eval = self.n_free = self.n_skip = self.n_crawl = 0
+        self.n_eval = self.n_free = self.n_skip = self.n_crawl = self.n_cert = self.n_cert_calls = 0
+        self.cert_k = 8
 
     def run(self) -> ForecastResult:
         fc, table, path, rule = self.fc, self.table, self.table.path, self.fc.rule
@@ -230,6 +244,19 @@ class _Pass:
                     s, t = min(s + n * dt, s_end), t + n * dt
                     delay = t - (s - s0)
                     self.n_skip += n
+                    qd_stale = True
+                    if status is None and rule.fires(t, delay, self.t_rem):
+                        status = self._fire(t)
+                        if not self.run_to_end:
+                            break
+                    continue
+                n = self._certified_steps(s, t, human, valid_until, delay) if self.cutoff else 0
+                if n > 0:
+                    if self.record:
+                        self.timeline.append(TimelinePoint(t, s, 1.0, "none", steps=n, kind="certified"))
+                    s, t = min(s + n * dt, s_end), t + n * dt
+                    delay = t - (s - s0)
+                    self.n_cert += n
                     qd_stale = True
                     if status is None and rule.fires(t, delay, self.t_rem):
                         status = self._fire(t)
@@ -286,7 +313,7 @@ class _Pass:
             threshold_s=rule.loss_threshold_s(self.t_rem), s0=s0, s_final=s, min_alpha=self.min_alpha,
             min_separation_m=self.min_sep, slowdown=self.slowdown or self.first_dip, human_model=self.human.name,
             steps_evaluated=self.n_eval, steps_free=self.n_free, steps_skipped=self.n_skip, wall_s=wall,
-            steps_crawl=self.n_crawl,
+            steps_crawl=self.n_crawl, steps_certified=self.n_cert, certificates=self.n_cert_calls,
             fired_at_s=self.fired_at, timeline=tuple(self.timeline),
             extra={"table_points": table.points_evaluated, "cutoff": self.cutoff, "t_sim_s": dt,
                    "crawl_step_s": fc.crawl_dt if self.crawl else 0.0},
@@ -322,6 +349,40 @@ class _Pass:
             n = min(n, self.fc.rule.steps_to_fire(t, delay, self.t_rem, dt, 1.0))
         return max(n, 0)
 
+    def _certified_steps(self, s: float, t: float, human: HumanState, valid_until: float, delay: float) -> int:
+        """Steps k = 0..K−1 at α = 1 proven by one batch call of the scaler (0 if not proven)."""
+        if human.n_parts == 0:
+            return 0
+        fc, dt = self.fc, self.fc.dt
+        k = min(self.cert_k, _count_below(t, valid_until, dt), _count_below(t, fc.horizon_s, dt),
+                _count_below(s, self.s_end - _END_EPS_S, dt))
+        if self.fired_at is None:
+            k = min(k, fc.rule.steps_to_fire(t, delay, self.t_rem, dt, 1.0))
+        if k < 2:
+            return 0
+        path, kin = self.table.path, fc._cert_kin
+        a, b, jv, jw = [], [], [], []
+        for i in range(k):
+            point = path.at(s + i * dt)
+            caps = kin.capsule_state(point.q_rad)
+            d = point.dq_ds * point.s_dot_nom
+            a.append(caps.a_m)
+            b.append(caps.b_m)
+            jv.append(caps.jv @ d)
+            jw.append(caps.jw @ d)
+        stacked = CapsuleState(np.concatenate(a), np.concatenate(b), np.tile(self.table.radius_m, k),
+                               _first_column(np.concatenate(jv)), _first_column(np.concatenate(jw)))
+        unit = np.zeros(6)
+        unit[0] = 1.0
+        fc.cert_scaler.reset()
+        res = fc.cert_scaler.scale_capsules(stacked, unit, unit, human, STAMP_S)
+        self.n_cert_calls += 1
+        if res.alpha >= 1.0 - CRUISE_TOL and not res.protective_stop:
+            self.cert_k = min(2 * self.cert_k, CERT_MAX_STEPS)
+            return k
+        self.cert_k = max(1, self.cert_k // 4)
+        return 0
+
     def _held_steps(self, t: float, valid_until: float, delay: float, armed: bool) -> int:
         dt = self.fc.dt
         n = min(_count_below(t, valid_until, dt), _count_below(t, self.fc.horizon_s, dt))
@@ -350,6 +411,13 @@ class _Pass:
         slowdown = self.slowdown or self.first_dip
         lead = slowdown.t_virt_s if slowdown is not None else t
         return "warn" if self.fc.rule.lead_ok(lead) else "deferred"
+
+
+def _first_column(v: np.ndarray) -> np.ndarray:
+    """(n, 3) velocities as (n, 3, 6) Jacobians whose product with e_0 gives them back."""
+    out = np.zeros((v.shape[0], 3, 6))
+    out[:, :, 0] = v
+    return out
 
 
 def _count_below(x0: float, limit: float, dt: float) -> int:

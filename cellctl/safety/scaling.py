@@ -79,6 +79,19 @@ class ScalingResult:
     reason: str
 
 
+_SCALING_FIELDS = (
+    "alpha", "limited_by", "feasible", "accel_overridden", "protective_stop", "min_separation_m", "v_approach_m_s",
+    "v_lim_m_s", "robot_part", "human_part", "reason",
+)
+
+
+def _scaling_result(*values) -> ScalingResult:
+    """A :class:`ScalingResult` without the frozen-dataclass ``__init__`` (8 µs → ~1 µs, once per cycle)."""
+    result = object.__new__(ScalingResult)
+    result.__dict__.update(zip(_SCALING_FIELDS, values, strict=True))
+    return result
+
+
 @dataclass(frozen=True)
 class PairRows:
     """The SSM rows of every robot (R) × human (H) capsule pair, for inspection and auditing.
@@ -379,16 +392,16 @@ class SafetyScaler:
     def _make(self, alpha, kind, feasible, overridden, pairs: _Pairs | None, pair: int, reason: str) -> ScalingResult:
         alpha = min(max(float(alpha), 0.0), 1.0)
         if pairs is None:
-            return ScalingResult(alpha, kind, feasible, overridden, self._latched, math.inf, 0.0, math.inf, "", "",
-                                 reason)
+            return _scaling_result(alpha, kind, feasible, overridden, self._latched, math.inf, 0.0, math.inf, "", "",
+                                   reason)
         v_lim = pairs.v_lim
         if pair < 0:
             pair = int((v_lim - alpha * pairs.approach).argmin())
         r, h = divmod(pair, v_lim.shape[1])
         sep = pairs.sep
-        return ScalingResult(alpha, kind, feasible, overridden, self._latched, float(sep.flat[sep.argmin()]),
-                             alpha * float(pairs.approach.flat[pair]), float(v_lim.flat[pair]),
-                             self._robot_names[r], pairs.human.part_name(h), reason)
+        return _scaling_result(alpha, kind, feasible, overridden, self._latched, float(sep.flat[sep.argmin()]),
+                               alpha * float(pairs.approach.flat[pair]), float(v_lim.flat[pair]),
+                               self._robot_names[r], pairs.human.part_name(h), reason)
 
     def _error(self, reason: str) -> ScalingResult:
         return ScalingResult(0.0, "solver_error", False, True, self._latched, math.nan, 0.0, INSIDE, "", "",

@@ -139,3 +139,29 @@ def test_bind_listener_reports_a_taken_port():
         taken.listen(1)
         with pytest.raises(OSError, match=r"cannot listen on 127.0.0.1:\d+ for the web API"):
             bind_listener("127.0.0.1", taken.getsockname()[1])
+
+
+def test_bind_listener_gives_asyncio_connections_tcp_nodelay():
+    """asyncio sets TCP_NODELAY only when the socket's proto is TCP; without it small responses wait ~40 ms (Nagle)."""
+    import asyncio
+
+    sock = bind_listener("127.0.0.1", 0)
+    port = sock.getsockname()[1]
+
+    async def main() -> int:
+        seen: asyncio.Future = asyncio.get_running_loop().create_future()
+
+        async def handle(_reader, writer) -> None:
+            conn = writer.get_extra_info("socket")
+            seen.set_result(conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            writer.close()
+
+        server = await asyncio.start_server(handle, sock=sock)
+        async with server:
+            _r, w = await asyncio.open_connection("127.0.0.1", port)
+            nodelay = await asyncio.wait_for(seen, 10.0)
+            w.close()
+        return nodelay
+
+    assert sock.proto == socket.IPPROTO_TCP
+    assert asyncio.run(main()) != 0

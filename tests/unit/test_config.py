@@ -71,17 +71,10 @@ def test_wrong_type_is_named(raw, key):
     assert err.value.key == key
 
 
-@pytest.mark.xfail(strict=True, reason="config._build names a non-table section 'ssm.' (trailing dot); lead to fix")
 def test_section_of_wrong_type_is_named_exactly():
-    with pytest.raises(ConfigError) as err:
-        parse_config({"ssm": 3})
-    assert err.value.key == "ssm"
-
-
-def test_section_of_wrong_type_is_named():
     with pytest.raises(ConfigError, match="expected a table") as err:
         parse_config({"ssm": 3})
-    assert err.value.key.rstrip(".") == "ssm"
+    assert err.value.key == "ssm"
 
 
 def test_wrong_length_and_choice_are_named():

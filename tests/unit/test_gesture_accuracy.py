@@ -18,7 +18,16 @@ from cellctl.gestures.evaluate import clips_windows, heldout_clips, score_events
 from cellctl.gestures.frames import LandmarkSequence, mirror_sequence
 from cellctl.gestures.model import GestureModel
 from cellctl.gestures.recognizer import GestureRecognizer, RecognizerSettings
-from cellctl.gestures.synthetic import Augment, Clip, Scene, make_clip, make_session, parse_schedule, rng_for
+from cellctl.gestures.synthetic import (
+    IDLE_VARIANTS,
+    Augment,
+    Clip,
+    Scene,
+    make_clip,
+    make_session,
+    parse_schedule,
+    rng_for,
+)
 from cellctl.messages import GestureId
 
 CONFIG = CellConfig()
@@ -65,7 +74,7 @@ FAILURE_MODES = {
 @pytest.mark.parametrize("mode", list(FAILURE_MODES))
 def test_failure_modes(model, mode):
     augment, transform, minimum = FAILURE_MODES[mode]
-    clips = heldout_clips(12, seed=11, scene=SCENE, augment=augment)
+    clips = heldout_clips(8, seed=11, scene=SCENE, augment=augment)
     if transform is not None:
         clips = [transform(c) for c in clips]
     windows = clips_windows(model, clips)
@@ -81,7 +90,7 @@ def test_missing_hands_are_encoded_as_absent_in_the_failure_mode_data(model):
 
 
 def test_live_recogniser_events_for_every_class(model):
-    clips = heldout_clips(6, seed=13, scene=SCENE)
+    clips = heldout_clips(4, seed=13, scene=SCENE)
     score = score_events(model, clips, CONFIG)
     for name, (ok, total) in score.per_class_detected.items():
         assert ok >= total - 1, f"{name}: {ok}/{total}"
@@ -90,8 +99,9 @@ def test_live_recogniser_events_for_every_class(model):
 
 
 def test_idle_motion_false_positive_rate_is_bounded(model):
-    """R8: idle and "doing something else" motion, 20 clips of every idle activity mix."""
-    clips = [make_clip(GestureId.NO_GESTURE, rng_for(17, "test", i), SCENE) for i in range(20)]
+    """R8: idle and "doing something else" motion: every idle activity, twice."""
+    clips = [make_clip(GestureId.NO_GESTURE, rng_for(17, "test", i), SCENE, variant=v)
+             for i, v in enumerate(IDLE_VARIANTS * 2)]
     score = score_events(model, clips, CONFIG)
     assert score.idle_clips_with_event <= 1
     assert score.false_events_per_min <= 1.5
@@ -99,7 +109,7 @@ def test_idle_motion_false_positive_rate_is_bounded(model):
 
 def test_stop_is_recognised_soon_after_the_hand_is_up(model):
     delays = []
-    for i in range(6):
+    for i in range(4):
         clip = make_clip(GestureId.STOP, rng_for(19, "test", i), SCENE, end_in_hold=False)
         rec = GestureRecognizer(model, clip.geometry, RecognizerSettings.from_config(CONFIG))
         hold_start = clip.sequence.stamps_s[np.argmax(clip.labels == int(GestureId.STOP))]

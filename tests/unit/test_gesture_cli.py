@@ -25,6 +25,9 @@ def test_generate_then_detect_place_it_there(tmp_path, capsys):
     points = [e for e in lines if e["gesture"] == "POINT_AT"]
     assert points and points[-1]["area"] == "left"
     assert {e["gesture"] for e in lines} == {"POINT_AT"}
+    assert main(["gestures", "eval", "--clips-per-class", "2", "--no-events", "--recorded", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"recorded {out}:" in text and "accuracy" in text
 
 
 def test_eval_prints_accuracy_confusion_and_latency(capsys):

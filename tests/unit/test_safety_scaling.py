@@ -367,6 +367,16 @@ def test_closed_form_and_piqp_scalers_agree(model):
     assert {"ssm", "acceleration", "protective_stop"} <= kinds
 
 
+def test_fast_result_constructor_is_a_real_scaling_result(scaler):
+    from cellctl.safety.scaling import _SCALING_FIELDS, ScalingResult
+
+    assert tuple(f.name for f in dataclasses.fields(ScalingResult)) == _SCALING_FIELDS
+    res = scaler.scale(Q_HOME, np.zeros(6), np.zeros(6), far_person(), NOW)
+    assert isinstance(res, ScalingResult) and res == ScalingResult(**dataclasses.asdict(res))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.alpha = 0.5
+
+
 def test_limits_of_the_model_are_used(model):
     lim = dataclasses.replace(default_limits(), qdd_max_rad_s2=np.full(6, 1.0))
     slow = build_ur10e(limits=lim)
