@@ -15,8 +15,8 @@ per re-check) and, separately, to the end of the path or the horizon. Methods:
 
 - ``straightforward``: ``SafetyScaler.scale`` (forward kinematics inside) on every step, no table;
 - ``table``: the per-trajectory table, exact cutoffs (free cruise, free steps, fixed points);
-- ``table+crawl``: the default, with crawl steps (``predictor.crawl_step_s``) while α is held
-  near 0 by the SSM bound.
+- ``table+coarse``: the default, with coarse steps (``predictor.coarse_step_s``) while the SSM bound
+  holds α below ``predictor.coarse_alpha``.
 
 Times are wall-clock medians over ``--repeat`` runs on whatever machine runs this (say which and how
 loaded when you quote them); "first" includes filling the table, later re-checks reuse it.
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import time
@@ -49,7 +50,8 @@ def people():
     from cellctl.safety import HumanState
 
     def body(x, y, v=(0.0, 0.0, 0.0)):
-        parts = {"torso": ([x, y, 0.1], [x - 0.07, y, 0.62], 0.2), "head": ([x - 0.02, y, 0.73], [x - 0.02, y, 0.82], 0.12),
+        parts = {"torso": ([x, y, 0.1], [x - 0.07, y, 0.62], 0.2),
+                 "head": ([x - 0.02, y, 0.73], [x - 0.02, y, 0.82], 0.12),
                  "right_forearm": ([x - 0.18, y - 0.15, 0.35], [x - 0.43, y, 0.15], 0.07)}
         return HumanState.capsules(parts, 0.0, velocity_m_s=np.tile(np.asarray(v, dtype=float), (3, 1)))
 
@@ -103,8 +105,8 @@ def bench_forecasts(repeat: int, steps: tuple[float, ...]) -> list[dict]:
             path = JointPath.from_waypoints(np.array(WAYPOINTS), model.limits)
             fc = Forecaster(model, config)
             hf = forecast_human(human, HumanModelParams.from_config(config))
-            for method, kwargs in (("straightforward", {"cutoff": False, "crawl": False}),
-                                   ("table", {"crawl": False}), ("table+crawl", {})):
+            for method, kwargs in (("straightforward", {"cutoff": False, "coarse": False}),
+                                   ("table", {"coarse": False}), ("table+coarse", {})):
                 if method == "straightforward" and step < 0.002 - 1e-12:
                     continue
                 firsts, walls, result = [], [], None
@@ -148,13 +150,16 @@ def _fmt(r: dict) -> str:
 # ---------------------------------------------------------------------------------- loop under predictor load
 def loop_with_predictor(seconds: float) -> dict:
     """Loop timing (in-process simulator paced in real time, the demo operator) without and with the
-    predictor process forecasting continuously (re-check rate 100 Hz: every snapshot)."""
-    from cellctl.messages import LoopCommand
+    predictor process at full load: the straightforward forecast (no table, no coarse steps) re-run on
+    every snapshot (50 Hz) and never warning, so the process is never idle."""
     from cellctl.loop import LoopProcess
+    from cellctl.messages import LoopCommand
     from cellctl.predictor.process import PredictorProcess
     from cellctl.telemetry import timing_figures
 
-    config = parse_config({"loop": {"snapshot_rate_hz": 50.0}, "predictor": {"recheck_rate_hz": 100.0}})
+    config = parse_config({"loop": {"snapshot_rate_hz": 50.0},
+                           "predictor": {"recheck_rate_hz": 100.0, "cutoff": False, "coarse_step_s": 0.0,
+                                         "min_loss_s": 600.0, "relative_threshold": 10.0}})
     out = {}
     for phase in ("without", "with"):
         proc = LoopProcess(config, "sim", {"realtime": True, "q0_rad": np.array(SWEEP_A)}, human_source="sim")
@@ -165,13 +170,15 @@ def loop_with_predictor(seconds: float) -> dict:
                 pred = PredictorProcess(config, proc.channels.snapshots, proc.channels.warnings)
                 pred.start()
             reader = proc.reader()
-            legs, end = 0, time.monotonic() + seconds
             targets = (SWEEP_B, SWEEP_A, FAR_1, SWEEP_A)
-            reader.cursor = reader.head
             cols = {"period_s": [], "compute_s": [], "dt_s": []}
             moving = True
             proc.send(LoopCommand("path", time.monotonic(), waypoints_rad=(targets[0],)))
+            legs, warm_until, end = 0, time.monotonic() + 5.0, time.monotonic() + 5.0 + seconds
+            recording = False
             while time.monotonic() < end:
+                if not recording and time.monotonic() >= warm_until:  # after start-up (spawn, imports, compiles)
+                    reader.cursor, recording = reader.head, True
                 time.sleep(0.2)
                 for event in proc.poll_events():
                     if event.kind == "state" and event.state == "idle":
@@ -181,43 +188,130 @@ def loop_with_predictor(seconds: float) -> dict:
                     proc.send(LoopCommand("path", time.monotonic(), waypoints_rad=(targets[legs % len(targets)],)))
                     moving = True
                 rows = reader.read_new()
-                for k in cols:
-                    cols[k].append(rows.col(k).copy())
+                if recording:
+                    for k in cols:
+                        cols[k].append(rows.col(k).copy())
             arrays = {k: np.concatenate(v) for k, v in cols.items()}
             out[phase] = timing_figures(arrays["period_s"], arrays["compute_s"], arrays["dt_s"])
             out[phase]["legs"] = legs
         finally:
             if pred is not None:
+                try:
+                    with open(f"/proc/{pred.pid}/stat") as f:
+                        fields = f.read().rsplit(")", 1)[1].split()
+                    out["predictor_cpu_s"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+                except (OSError, IndexError, ValueError):
+                    pass
                 pred.stop()
             proc.shutdown()
             proc.close()
     return out
 
 
+# ---------------------------------------------------------------------------------- person models
+def kalman_velocity(points: np.ndarray, dt: float, noise_m: float, accel_m_s2: float = 3.0) -> tuple:
+    """A constant-velocity Kalman filter per coordinate over (N, ...) noisy positions: (positions, velocities)."""
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    q = accel_m_s2**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+    r = noise_m**2
+    shape = points.shape[1:]
+    x = np.stack((points[0], np.zeros(shape)))  # (2, ...)
+    p = np.broadcast_to(np.diag([r, 1.0]), (*shape, 2, 2)).copy()
+    pos, vel = [x[0].copy()], [x[1].copy()]
+    for z in points[1:]:
+        x = np.einsum("ij,j...->i...", f, x)
+        p = f @ p @ f.T + q
+        s_ = p[..., 0, 0] + r
+        k = p[..., :, 0] / s_[..., None]  # (..., 2)
+        innov = z - x[0]
+        x = x + np.moveaxis(k, -1, 0) * innov
+        p = p - k[..., :, None] * p[..., 0, :][..., None, :]
+        pos.append(x[0].copy())
+        vel.append(x[1].copy())
+    return np.array(pos), np.array(vel)
+
+
+def bench_person_models(seconds: float = 60.0, rate_hz: float = 20.0, noise_m: float = 0.02) -> list[dict]:
+    """Prediction error of the person models on the simulated operator (demo and random scenes) with tracker noise."""
+    from sim_backend.operator import demo_scene, random_scene
+
+    rng = np.random.default_rng(7)
+    dt = 1.0 / rate_hz
+    rows = []
+    for scene_name, scene in (("demo", demo_scene()), ("random", random_scene(3, seconds))):
+        times = np.arange(0.0, seconds, dt)
+        samples = [scene.sample(t) for t in times]
+        truth = np.array([np.concatenate((smp.a_m, smp.b_m)) for smp in samples])  # (N, 12, 3)
+        v_tracker = np.array([np.concatenate((smp.velocity_m_s, smp.velocity_m_s)) for smp in samples])
+        measured = truth + rng.normal(0.0, noise_m, truth.shape)
+        v_diff = np.vstack((np.zeros((1, *truth.shape[1:])), np.diff(measured, axis=0) / dt))
+        kf_pos, kf_vel = kalman_velocity(measured, dt, noise_m)
+        for horizon in (0.5, 1.0):
+            k = int(round(horizon / dt))
+            future = truth[k:]
+            models = {
+                "stationary": measured[:-k],
+                "cv, tracker velocity": measured[:-k] + _clamp(v_tracker[:-k]) * horizon,
+                "cv, 2-sample difference": measured[:-k] + _clamp(v_diff[:-k]) * horizon,
+                "cv, Kalman filter": kf_pos[:-k] + _clamp(kf_vel[:-k]) * horizon,
+                "cv, Kalman velocity only": measured[:-k] + _clamp(kf_vel[:-k]) * horizon,
+            }
+            for name, pred in models.items():
+                err = np.linalg.norm(pred - future, axis=-1)
+                moving = np.linalg.norm(v_tracker[:-k], axis=-1) > 0.2
+                rows.append({"scene": scene_name, "horizon_s": horizon, "model": name, "rms_m": float(np.sqrt(
+                    np.mean(err**2))), "p95_m": float(np.percentile(err, 95)), "moving_rms_m": float(np.sqrt(
+                    np.mean(err[moving] ** 2))) if moving.any() else math.nan})  # fmt: skip
+    return rows
+
+
+def _clamp(v: np.ndarray, max_speed: float = 1.6) -> np.ndarray:
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, max_speed / np.maximum(speed, 1e-12))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5, help="runs per figure (median)")
     parser.add_argument("--steps", default="0.002,0.01", help="virtual steps t_sim to measure, seconds")
+    parser.add_argument("--models", action="store_true", help="also measure the person models' prediction error")
+    parser.add_argument("--forecasts", action=argparse.BooleanOptionalAction, default=True,
+                        help="measure the forecasts (default on)")
     parser.add_argument("--with-loop", type=float, default=0.0, metavar="S",
                         help="also measure the loop's timing without/with the predictor at full load, S s each")
     args = parser.parse_args(argv)
     config = parse_config({})
-    print("per call (best of runs):")
-    for name, us in bench_costs(config, args.repeat).items():
-        print(f"  {name:<40} {us:8.1f} µs")
-    print("\none forecast from s = 0, 10.19 s remaining (until the rule fires; 'full' = to the end/horizon):")
-    print(HEADER)
-    rows = bench_forecasts(args.repeat, tuple(float(x) for x in args.steps.split(",")))
+    rows = []
+    if args.forecasts:
+        print("per call (best of runs):")
+        for name, us in bench_costs(config, args.repeat).items():
+            print(f"  {name:<40} {us:8.1f} µs")
+        print("\none forecast from s = 0, 10.19 s remaining (until the rule fires; 'full' = to the end/horizon):")
+        print(HEADER)
+        rows = bench_forecasts(args.repeat, tuple(float(x) for x in args.steps.split(",")))
     for person in ("standing", "walking"):
         base = [r for r in rows if r["person"] == person and r["method"] == "straightforward" and r["t_sim_ms"] == 2]
-        best = [r for r in rows if r["person"] == person and r["method"] == "table+crawl" and r["t_sim_ms"] == 2]
+        best = [r for r in rows if r["person"] == person and r["method"] == "table+coarse" and r["t_sim_ms"] == 2]
         table = [r for r in rows if r["person"] == person and r["method"] == "table" and r["t_sim_ms"] == 2]
         if base and best and table:
             print(f"  {person}: table gains {base[0]['recheck_ms'] / table[0]['recheck_ms']:.1f}× (exact), "
-                  f"table+crawl {base[0]['recheck_ms'] / best[0]['recheck_ms']:.1f}× over the straightforward step")
+                  f"table+coarse {base[0]['recheck_ms'] / best[0]['recheck_ms']:.1f}× over the straightforward step")
+    if args.models:
+        print("\nperson models on the simulated operator, 20 Hz samples (the snapshot rate) with 2 cm tracker noise "
+              "(error of the predicted capsule end points):")
+        print(f"  {'scene':<7} {'horizon':>7} {'model':<26} {'rms':>7} {'p95':>7} {'rms moving':>10}")
+        for r in bench_person_models():
+            print(f"  {r['scene']:<7} {r['horizon_s']:>6.1f}s {r['model']:<26} {r['rms_m']:>6.3f}m {r['p95_m']:>6.3f}m "
+                  f"{r['moving_rms_m']:>9.3f}m")
     if args.with_loop > 0:
         print(f"\nloop timing, in-process simulator paced in real time, {args.with_loop:g} s per phase:")
-        for phase, f in loop_with_predictor(args.with_loop).items():
+        figures = loop_with_predictor(args.with_loop)
+        if "predictor_cpu_s" in figures:
+            print(f"  (the predictor process used {figures['predictor_cpu_s']:.1f} s of CPU in its "
+                  f"{args.with_loop:g} s phase)")
+        for phase, f in figures.items():
+            if not isinstance(f, dict) or "legs" not in f:
+                continue
             print(f"  predictor {phase:<7}: period p50 {f.get('period_p50_us', math.nan):.0f} µs, "
                   f"p99 {f.get('period_p99_us', math.nan):.0f}, p99.9 {f.get('period_p999_us', math.nan):.0f}, "
                   f"max {f.get('period_max_us', math.nan):.0f}; compute p50 {f.get('compute_p50_us', math.nan):.0f} "

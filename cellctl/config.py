@@ -147,7 +147,8 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PredictorConfig:
     enabled: bool = _f(True, "run the predictive simulator")
-    t_sim_s: float = _f(0.002, "virtual step of the forecast; the LP's acceleration rows use it too", lo=0.0005, hi=0.05)
+    t_sim_s: float = _f(0.002, "virtual step of the forecast; the LP's acceleration rows use it too",
+                        lo=0.0005, hi=0.05)
     relative_threshold: float = _f(0.2, "warn when T_virt / T_rem exceeds 1 + this ...", lo=0.0, hi=10.0)
     min_loss_s: float = _f(1.0, "... and T_virt - T_rem exceeds this many seconds", lo=0.0, hi=600.0)
     check: str = _f("projected", "when to test the threshold: as soon as the loss is certain, or on elapsed T_virt",
@@ -157,7 +158,7 @@ class PredictorConfig:
                            lo=0.0, hi=3600.0)
     min_lead_s: float = _f(1.0, "a warning with less lead than this is sent but flagged late", lo=0.0, hi=60.0)
     slowdown_alpha: float = _f(0.9, "α below which the virtual robot counts as slowed (when/where)", lo=0.0, hi=1.0)
-    human_model: str = _f("stationary", "how the predicted person moves",
+    human_model: str = _f("constant_velocity", "how the predicted person moves",
                           choices=("stationary", "constant_velocity"))
     cv_horizon_s: float = _f(1.0, "constant velocity: extrapolate this long, then hold", lo=0.0, hi=10.0)
     cv_max_speed_m_s: float = _f(1.6, "constant velocity: speed bound of each body part", lo=0.0, hi=5.0)
@@ -168,9 +169,9 @@ class PredictorConfig:
     grid_step_s: float = _f(0.02, "tabulation step in s (nominal seconds) of the per-trajectory table",
                             lo=0.001, hi=0.5)
     cutoff: bool = _f(True, "exact skips (free cruise, fixed points); false evaluates every step")
-    crawl_step_s: float = _f(0.02, "step while the virtual robot crawls (α < crawl_alpha, SSM-limited); 0: off",
-                             lo=0.0, hi=0.2)
-    crawl_alpha: float = _f(0.1, "α below which an SSM-limited virtual robot counts as crawling", lo=0.0, hi=1.0)
+    coarse_step_s: float = _f(0.02, "step while the SSM bound holds the virtual robot below coarse_alpha; 0: off",
+                              lo=0.0, hi=0.2)
+    coarse_alpha: float = _f(0.9, "α below which an SSM-limited virtual robot takes coarse steps", lo=0.0, hi=1.0)
     wait_motion_m: float = _f(0.15, "predicted motion before the slowdown above which the advice is 'wait'",
                               lo=0.0, hi=5.0)
     area_radius_m: float = _f(0.45, "a conflict farther than this (xy) from every named area names none",

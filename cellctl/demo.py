@@ -11,7 +11,14 @@ What runs, each in its own process, all on loopback:
    the robot following the demo path back and forth across the front of the table;
 3. the simulated operator (``sim_backend.operator``, the ``demo`` scene), published over the UDP
    human feed that a real tracker uses: they walk from a shelf into the robot's path, reach into
-   the shared space and walk out again, every 30 s.
+   the shared space and walk out again, every 30 s;
+4. the predictor and the perception (fusion) process of ``cellctl run``. Without ``--config`` the
+   demo's predictor uses the constant-velocity person model re-checked at 10 Hz
+   (:func:`demo_predictor`): the operator walks in, and a stationary prediction would only see
+   them once they stand in the way.
+   The predictor's warning (``PREDICTOR WARNING: ...``, ``/v1/status`` → ``predictor.last_warning``,
+   and a robot prompt in the voice API) comes before the robot slows; the end of the run says how
+   far ahead it came for each trajectory that slowed for the operator.
 
 The live status line shows the loop state, α, what limited it and the separation; at the end the
 run's figures. Exit status 0 after ``--duration`` or Ctrl-C, 1 if a part died, 2 if start-up failed.
@@ -45,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, help="web API port (default: voice.port; 0 = any free port)")
     parser.add_argument("--scene", default="demo", choices=("demo", "random"), help="the operator's scene")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random scene")
+    parser.add_argument("--no-predictor", action="store_true", help="do not start the predictor process")
+    parser.add_argument("--no-fusion", action="store_true", help="do not start the perception (fusion) process")
+    parser.add_argument("--gestures", metavar="SPEC", help="also recognise gestures from a landmark source "
+                        "(camera[:N], file:PATH.npz, synthetic:POINT_AT@left,...)")  # fmt: skip
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                         help="seconds between status lines (0: none)")  # fmt: skip
 
@@ -58,6 +69,11 @@ def main(args: argparse.Namespace) -> int:
     if not args.duration > 0:
         print(f"cellctl demo: --duration must be positive, got {args.duration}")
         return EXIT_START_FAILED
+    if args.gestures and args.no_fusion:
+        print("cellctl demo: --gestures needs the perception process (drop --no-fusion)")
+        return EXIT_START_FAILED
+    if not args.config:
+        config = demo_predictor(config)
     return run_demo(
         config,
         duration_s=args.duration,
@@ -67,7 +83,23 @@ def main(args: argparse.Namespace) -> int:
         scene=args.scene,
         seed=args.seed,
         status_interval_s=args.status_interval,
+        predictor=not args.no_predictor,
+        fusion=not args.no_fusion,
+        gesture_source=args.gestures,
     )
+
+
+def demo_predictor(config: CellConfig) -> CellConfig:
+    """The demo's predictor settings (used without ``--config``).
+
+    The demo's operator walks into the path while the robot sweeps in legs of ~1.1 s: a stationary
+    prediction sees them only once they stand in the way, and a re-check every 0.5 s comes after
+    the robot has started to slow. A constant-velocity prediction re-checked at 10 Hz (a forecast
+    costs a few ms) warns before the robot slows.
+    """
+    p = dataclasses.replace(config.predictor, human_model="constant_velocity",
+                            recheck_rate_hz=max(config.predictor.recheck_rate_hz, 10.0))  # fmt: skip
+    return dataclasses.replace(config, predictor=p)
 
 
 def run_demo(
@@ -80,6 +112,9 @@ def run_demo(
     seed: int = 0,
     status_interval_s: float = 1.0,
     out: Any = None,
+    predictor: bool = True,
+    fusion: bool = True,
+    gesture_source: str | None = None,
 ) -> int:
     """Simulator + ``cellctl run`` over RTDE + the operator over UDP; returns the exit status."""
     options = RunOptions(
@@ -94,6 +129,9 @@ def run_demo(
         cycle_rad=DEFAULT_CYCLE_RAD,
         status_interval_s=status_interval_s,
         program="cellctl demo",
+        predictor=predictor,
+        fusion=fusion,
+        gesture_source=gesture_source,
     )
     if out is not None:
         options.out = out
@@ -114,6 +152,10 @@ def run_demo(
         options.backend_options["host"] = ports["host"]
         options.robot_label = f"simulated UR10e, RTDE {ports['host']}:{ports['rtde']}"
         cell.say(f"cellctl demo: simulated UR10e (pid {sim.pid}) on {ports['describe']}")
+        if predictor and config.predictor.enabled:
+            p = config.predictor
+            cell.say(f"predictor: {p.human_model.replace('_', '-')} person model, re-checked at "
+                     f"{p.recheck_rate_hz:g} Hz")  # fmt: skip
 
     def after_start(cell: Cell) -> None:
         host, port = cell.relay.feed.address

@@ -4,11 +4,24 @@
     cellctl run --backend ur --robot 127.0.0.1                            # `cellctl sim` on loopback
     cellctl run --backend sim --cycle --duration 30                       # the in-process simulator
 
-The supervisor (this process) starts the loop process (DESIGN.md §2), the web process (uvicorn
-on ``voice.bind_host:voice.port``) and, for the UDP human feed, a relay thread that validates
-datagrams outside the loop's process. It prints a status line and watches its children:
+The supervisor (this process) starts, each in its own OS process (DESIGN.md §2):
 
-- a part dies ⇒ the robot is stopped first (a stop through the loop's mailbox, then the loop's
+- the control loop (``cellctl.loop``; the only writer of robot commands);
+- the web process (uvicorn on ``voice.bind_host:voice.port``: ``/v1/status``, the voice API);
+- the predictor (``cellctl.predictor.process``): snapshots from the loop in, each warning out to the
+  loop (telemetry, the ``PREDICTOR WARNING`` line) and to the voice API (a robot-initiated prompt,
+  ``predictor.last_warning`` in ``/v1/status``); off with ``--no-predictor`` or ``predictor.enabled``;
+- the perception process (``cellctl.perception_process``, where torch lives): the fusion of voice and
+  gesture inputs from the web process (and, with ``--gestures SPEC``, the gesture recogniser on a
+  landmark source); fused commands go to the web process (``GET /v1/fused``), to the loop's mailbox
+  where the loop understands them, and to this output; off with ``--no-fusion``;
+
+and, for the UDP human feed, a relay thread that validates datagrams outside the loop's process.
+It prints a status line and watches its children:
+
+- a part dies (any of them, also the predictor or the perception process: a cell that runs
+  without the warnings or the gesture STOP it was started with is not the cell the operator
+  expects) ⇒ the robot is stopped first (a stop through the loop's mailbox, then the loop's
   own shutdown stops it again); if the loop itself died, the robot-side RTDE watchdog stops the
   arm and the supervisor also sends a Dashboard ``stop``; then the rest shuts down, a message
   says what happened, and the exit status is 1;
@@ -55,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trace", metavar="FILE.npz", help="record every tick into a safety trace")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     parser.add_argument("--cycle", action="store_true", help="follow the demo path back and forth")
+    parser.add_argument("--no-predictor", action="store_true", help="do not start the predictor process")
+    parser.add_argument("--no-fusion", action="store_true", help="do not start the perception (fusion) process")
+    parser.add_argument("--gestures", metavar="SPEC", help="recognise gestures from a landmark source: camera[:N], "
+                        "file:PATH.npz or synthetic:POINT_AT@left,STOP,... (default: none; REST gestures only)")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                         help="seconds between status lines (0: none)")  # fmt: skip
 
@@ -76,6 +93,9 @@ class RunOptions:
     status_interval_s: float = 1.0
     robot_label: str = ""
     web_tokens: dict[str, set[str]] | None = None  # None: the voice API reads $CELLCTL_TOKENS
+    predictor: bool = True  # and config.predictor.enabled
+    fusion: bool = True
+    gesture_source: str | None = None  # landmark source spec for the perception process
     program: str = "cellctl run"
     out: TextIO = field(default_factory=lambda: sys.stdout)
 
@@ -103,6 +123,8 @@ def options_from_args(args: argparse.Namespace) -> RunOptions:
         config = _replace(config, "human", feed_port=args.feed_port)
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be positive, got {args.duration}")
+    if args.gestures and args.no_fusion:
+        raise ValueError("--gestures needs the perception process (drop --no-fusion)")
     options = RunOptions(
         config=config,
         backend=args.backend,
@@ -113,6 +135,9 @@ def options_from_args(args: argparse.Namespace) -> RunOptions:
         duration_s=args.duration,
         cycle_rad=DEFAULT_CYCLE_RAD if args.cycle else None,
         status_interval_s=args.status_interval,
+        predictor=not args.no_predictor,
+        fusion=not args.no_fusion,
+        gesture_source=args.gestures,
     )
     if args.backend == "ur":
         host = args.robot or config.robot.host
@@ -144,6 +169,9 @@ class Cell:
         self.relay: Any = None
         self.trace: Any = None
         self.web_channels: Any = None
+        self.predictor: Any = None
+        self.perception: Any = None
+        self.notices: Any = None  # perception → supervisor
         self.stop_requested = threading.Event()
         self.stop_reason = ""
         self.started_s = time.monotonic()
@@ -188,21 +216,25 @@ class Cell:
 
         opts, config = self.options, self.config
         in_loop_human = opts.human_source != "udp"
+        use_predictor = opts.predictor and config.predictor.enabled
         self.loop = LoopProcess(
             config,
             opts.backend,
             opts.backend_options,
             human_source=opts.human_source if in_loop_human else "channel",
             human_options=opts.human_options if in_loop_human else {},
-            predictor=False,
+            predictor=use_predictor,
         )
         self.web_channels = WebChannels(
             mailbox=self.loop.channels.mailbox,
             telemetry=self.loop.telemetry,
             robot_events=Channel.create("robot-events", slots=64, slot_bytes=16384, writers="many"),
             fusion_in=Channel.create("fusion-in", slots=64, slot_bytes=4096, writers="many"),
+            fused=Channel.create("fused", slots=64, slot_bytes=16384, writers="many") if opts.fusion else None,
         )
-        info = CellInfo(backend=opts.backend, robot=opts.robot_label, human_source=opts.human_source)
+        processes = {"predictor": use_predictor, "fusion": opts.fusion, "gestures": opts.gesture_source}
+        info = CellInfo(backend=opts.backend, robot=opts.robot_label, human_source=opts.human_source,
+                        extra={"processes": processes})  # fmt: skip
         self.web = WebProcess(config, self.web_channels, info, host=opts.web_host, port=opts.web_port,
                               tokens=opts.web_tokens)  # fmt: skip
         if opts.human_source == "udp":
@@ -214,13 +246,42 @@ class Cell:
         if opts.backend == "ur" and opts.human_source == "sim" and not _is_loopback(host):
             self.say(f"WARNING: the robot at {host} is slowed for a SIMULATED person only; people in the real cell "
                      "are not tracked (set human.source = 'udp' and connect the tracker)")  # fmt: skip
-        self.web.spawn()  # it imports the web stack while the loop connects to the robot
+        if opts.fusion:
+            self._spawn_perception()  # torch imports while the loop connects to the robot
+        self.web.spawn()  # it imports the web stack meanwhile too
+        if use_predictor:
+            self._start_predictor()
         self.loop.start()
         self.say(f"control loop ready (pid {self.loop.pid}){self._realtime_text()}")
         self.web.wait_ready()
         self.say(f"web API listening on {self.web.url}  (GET /v1/status, /healthz)  pid {self.web.pid}")
+        if self.predictor is not None:
+            self.say(f"predictor running (pid {self.predictor.pid}): warnings go to the loop and the voice API")
+        if self.perception is not None:
+            what = self.perception.wait_ready()
+            self.say(f"perception process ready (pid {self.perception.pid}): {what}; fused commands on "
+                     f"{self.web.url}/v1/fused")  # fmt: skip
         if opts.cycle_rad:
             self._cycler = Cycler(self.loop, opts.cycle_rad)
+
+    def _start_predictor(self) -> None:
+        from cellctl.predictor.process import PredictorProcess
+
+        outputs = [self.loop.channels.warnings, self.web_channels.robot_events]
+        self.predictor = _NamedPart("predictor process", PredictorProcess(self.config, self.loop.channels.snapshots,
+                                                                          outputs))  # fmt: skip
+        self.predictor.process.start()
+
+    def _spawn_perception(self) -> None:
+        from cellctl.channels import Channel
+        from cellctl.perception_process import PerceptionChannels, PerceptionProcess
+
+        self.notices = Channel.create("perception-notices", slots=64, slot_bytes=8192, writers="many")
+        channels = PerceptionChannels(fusion_in=self.web_channels.fusion_in, mailbox=self.loop.channels.mailbox,
+                                      fused=self.web_channels.fused, robot_events=self.web_channels.robot_events,
+                                      notices=self.notices)  # fmt: skip
+        self.perception = PerceptionProcess(self.config, channels, self.options.gesture_source)
+        self.perception.spawn()
 
     def _human_text(self) -> str:
         if self.options.human_source == "udp":
@@ -256,7 +317,7 @@ class Cell:
         opts = self.options
         reader = self.loop.reader()
         self._status = StatusFormatter(reader, self.started_s)
-        self.stats = RunStats(self.loop.reader())
+        self.stats = RunStats(self.loop.reader(), self.config.predictor.slowdown_alpha)
         next_status = time.monotonic() + max(opts.status_interval_s, 0.05)
         ready_s = time.monotonic()
         while True:
@@ -264,6 +325,9 @@ class Cell:
                 return self.shutdown(self.stop_reason or "stop requested", EXIT_OK)
             for part in self.parts:  # first: a dead simulator takes the loop with it, and is the cause
                 if not part.is_alive():
+                    return self.part_died(f"the {part.name} died (exit code {_exit_text(part.exitcode)})")
+            for part in (self.predictor, self.perception):
+                if part is not None and not part.is_alive():
                     return self.part_died(f"the {part.name} died (exit code {_exit_text(part.exitcode)})")
             if not self.loop.is_alive():
                 return self.loop_died()
@@ -291,6 +355,15 @@ class Cell:
             if self._cycler is not None:
                 self._cycler.on_event(event)
             text = describe_event(event)
+            if text and not self._quiet_events:
+                self.say(text)
+        self._handle_notices()
+
+    def _handle_notices(self) -> None:
+        if self.notices is None:
+            return
+        for notice in self.notices.poll():
+            text = describe_notice(notice)
             if text and not self._quiet_events:
                 self.say(text)
 
@@ -366,8 +439,13 @@ class Cell:
         if self.relay is not None:
             self.relay.stop()
             self.relay.feed.close()
-        if self.web is not None:
-            self.web.stop()
+        # the web, perception and predictor processes (all write to the loop's channels) end together, first
+        stopping = [threading.Thread(target=p.stop, name=f"stop-{i}", daemon=True)
+                    for i, p in enumerate((self.web, self.perception, self.predictor)) if p is not None]  # fmt: skip
+        for thread in stopping:
+            thread.start()
+        for thread in stopping:
+            thread.join(15.0)
         loop_code = None
         if self.loop is not None:
             loop_code = self.loop.shutdown()
@@ -384,12 +462,19 @@ class Cell:
         if self._status is not None and self.loop is not None:
             self.stats.update()
             self.say(self.stats.summary())
+            if self.predictor is not None:
+                self.say(self.stats.predictor_summary())
             self.say(self._status.final_figures())
         if self.loop is not None:
             self.loop.close()
         if self.web_channels is not None:
             self.web_channels.robot_events.unlink()
             self.web_channels.fusion_in.unlink()
+            if self.web_channels.fused is not None:
+                self.web_channels.fused.unlink()
+        if self.notices is not None:
+            self._handle_notices()
+            self.notices.unlink()
         if loop_code not in (None, 0):
             self.say(f"the control loop exited with code {_exit_text(loop_code)}")
 
@@ -466,9 +551,14 @@ PERSON_LIMITS = frozenset({"ssm", "protective_stop", "human_invalid", "human_dat
 class RunStats:
     """What happened during the run, from the telemetry (read outside the loop, between status lines)."""
 
-    def __init__(self, reader: Any) -> None:
+    def __init__(self, reader: Any, slowed_alpha: float = 0.9) -> None:
         self.reader = reader
         self.reader.cursor = reader.head
+        self.slowed_alpha = slowed_alpha  # a trajectory "slows for a person" when α drops below this
+        self.warnings = 0
+        self._warnings_seen: float | None = None
+        self.warned_at_s: dict[int, float] = {}  # trajectory id -> loop time its predictor warning arrived
+        self.slowed_at_s: dict[int, float] = {}  # trajectory id -> loop time α first dropped for a person
         self.ticks = 0
         self.min_separation_m = math.inf
         self.stopped_by_ssm_ticks = 0  # moving, α = 0 because of a person (SSM or invalid human data)
@@ -496,6 +586,45 @@ class RunStats:
         self.slowed_ticks += int((moving & person & (alpha > 1e-6) & (alpha < 0.999)).sum())
         tid = rows.col("trajectory_id")
         self.trajectories.update(int(t) for t in np.unique(tid[np.isfinite(tid)]))
+        self._update_warnings(rows, moving & person & (alpha < self.slowed_alpha), tid)
+
+    def _update_warnings(self, rows: Any, slowed: np.ndarray, tid: np.ndarray) -> None:
+        """When each trajectory's predictor warning arrived, and when it first slowed for a person."""
+        t_loop, count = rows.col("t_loop"), rows.col("warnings")
+        finite = np.isfinite(count)
+        if finite.any():
+            previous = self._warnings_seen if self._warnings_seen is not None else float(count[finite][0])
+            steps = np.diff(np.concatenate(([previous], np.where(finite, count, np.nan))))
+            warned_tid = rows.col("last_warning_trajectory_id")
+            for i in np.flatnonzero(steps > 0):
+                if np.isfinite(warned_tid[i]):
+                    self.warned_at_s.setdefault(int(warned_tid[i]), float(t_loop[i]))
+            self.warnings += int(np.nansum(np.clip(steps, 0, None)))
+            self._warnings_seen = float(count[finite][-1])
+        for trajectory in np.unique(tid[slowed & np.isfinite(tid)]):
+            first = int(np.flatnonzero(slowed & (tid == trajectory))[0])
+            self.slowed_at_s.setdefault(int(trajectory), float(t_loop[first]))
+
+    def predictor_summary(self) -> str:
+        """How the predictor's warnings compared with the slowdowns that really happened."""
+        ahead, late, unwarned = [], [], 0
+        for trajectory, slowed_s in sorted(self.slowed_at_s.items()):
+            warned_s = self.warned_at_s.get(trajectory)
+            if warned_s is None:
+                unwarned += 1
+            elif warned_s <= slowed_s:
+                ahead.append(slowed_s - warned_s)
+            else:
+                late.append(warned_s - slowed_s)
+        text = (f"predictor: {self.warnings} warning(s); {len(self.slowed_at_s)} trajectories slowed for a person "
+                f"(α < {self.slowed_alpha:g}): warned ahead on {len(ahead)}")  # fmt: skip
+        if ahead:
+            text += f" (lead {min(ahead):.2f}..{max(ahead):.2f} s)"
+        text += f", warned after the slowdown began on {len(late)}"
+        if late:
+            text += f" (late by {min(late):.2f}..{max(late):.2f} s)"
+        text += f", not warned on {unwarned}"
+        return text
 
     def summary(self) -> str:
         if not self.ticks:
@@ -546,12 +675,65 @@ def describe_event(event: Any) -> str | None:
             return f"loop {event.data.get('previous', '?')} → {event.state}: {event.text}"
         return None
     if kind == "warning":
-        return f"predictor warning: {event.text}"
+        d = event.data
+        figures = []
+        if isinstance(d.get("slowdown_in_s"), (int, float)):
+            figures.append(f"slowdown in {d['slowdown_in_s']:.1f} s")
+        if isinstance(d.get("seconds_lost"), (int, float)):
+            figures.append(f"{d['seconds_lost']:.1f} s lost")
+        if d.get("suggested_action"):
+            figures.append(f"suggested: {d['suggested_action']}")
+        tail = f" ({'; '.join(figures)})" if figures else ""
+        return f"PREDICTOR WARNING (trajectory {d.get('trajectory_id', '?')}): {event.text}{tail}"
+    if kind == "ready" and event.data.get("heavy_modules"):
+        return f"WARNING: the loop process imported {', '.join(event.data['heavy_modules'])} (it must not)"
     if kind in ("fault", "rejected", "realtime"):
         return f"loop {kind}: {event.text}"
     if kind == "exception":
         return f"loop exception: {event.data.get('error', event.text.splitlines()[0] if event.text else '')}"
     return None
+
+
+def describe_notice(notice: Any) -> str | None:
+    """A line for a notice of the perception process (fused commands, gestures, prompts, source trouble)."""
+    if not isinstance(notice, dict):
+        return None
+    kind, text = notice.get("kind"), notice.get("text", "")
+    if kind == "fused":
+        loop = notice.get("loop") or []
+        effect = f"→ loop {', '.join(loop)}" if loop else "→ no loop command (a task-layer command)"
+        return f"FUSED: {text} {effect}"
+    if kind == "gesture":
+        return f"gesture: {text}"
+    if kind == "prompt":
+        return f"fusion asks: {text}"
+    if kind == "source":
+        return f"{'ERROR' if notice.get('level') == 'error' else 'WARNING'}: {text}"
+    return None
+
+
+class _NamedPart:
+    """A supervised process object with a name for the supervisor's messages."""
+
+    def __init__(self, name: str, process: Any) -> None:
+        self.name, self.process = name, process
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.process.exitcode
+
+    def is_alive(self) -> bool:
+        return self.process.is_alive()
+
+    def stop(self) -> None:
+        # A dead child needs no stop: a child killed while it held its stop event's lock (multiprocessing.Event
+        # takes a shared lock in is_set / wait) would make ``set()`` here wait forever.
+        if self.process.is_alive():
+            self.process.stop()
 
 
 class StatusFormatter:

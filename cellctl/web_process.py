@@ -66,7 +66,9 @@ class ChannelCellLink:
         self._window = window_ticks
         self._lock = threading.Lock()  # the app may call from several threads; the reader has one cursor
         self._fused: collections.deque[FusedCommand] = collections.deque(maxlen=256)
+        self._fused_count = 0
         self._last_warning: PredictorWarning | None = None
+        self._warning_count = 0
         self._timing: dict[str, Any] = {}
         self._timing_at = -math.inf
         self.counters: collections.Counter[str] = collections.Counter()
@@ -85,7 +87,12 @@ class ChannelCellLink:
                 "timing": self._timing,
                 "latest": self._reader.latest(),
             }
-        return status_body(summary, self._info, self._last_warning, self.counters)
+            self._drain_fused()
+            fused = self._fused[-1] if self._fused else None
+        body = status_body(summary, self._info, self._last_warning, self.counters)
+        body["predictor"]["warnings"] = self._warning_count
+        body["fusion"] = {"last_fused": _fused_body(fused), "fused": self._fused_count}
+        return body
 
     def send_loop_command(self, command: LoopCommand) -> None:
         self._put(self._channels.mailbox, command, "loop_commands")
@@ -102,14 +109,21 @@ class ChannelCellLink:
         for event in events:
             if isinstance(event, PredictorWarning):
                 self._last_warning = event
+                self._warning_count += 1
         self.counters["robot_events"] += len(events)
         return events
 
     def latest_fused(self, limit: int = 20) -> list[FusedCommand]:
+        with self._lock:
+            self._drain_fused()
+            return list(self._fused)[-limit:]
+
+    def _drain_fused(self) -> None:
+        """Take the fused commands the perception process published (caller holds the lock)."""
         if self._channels.fused is not None:
-            with self._lock:
-                self._fused.extend(self._channels.fused.poll())
-        return list(self._fused)[-limit:]
+            new = [f for f in self._channels.fused.poll() if isinstance(f, FusedCommand)]
+            self._fused.extend(new)
+            self._fused_count += len(new)
 
     def _put(self, channel: Channel, message: Any, counter: str) -> None:
         try:
@@ -201,6 +215,20 @@ def _warning_body(warning: PredictorWarning | None) -> dict[str, Any] | None:
         "min_separation_m": warning.min_separation_m,
         "suggested_action": warning.suggested_action,
         "stamp_s": warning.stamp_s,
+    }
+
+
+def _fused_body(fused: FusedCommand | None) -> dict[str, Any] | None:
+    if fused is None:
+        return None
+    return {
+        "command": fused.command.name,
+        "area": fused.area,
+        "wait_time_s": fused.wait_time_s,
+        "confidence": fused.confidence,
+        "stamp_s": fused.stamp_s,
+        "gestures": [g.gesture.name for g in fused.gestures],
+        "voices": [v.command.name for v in fused.voices],
     }
 
 

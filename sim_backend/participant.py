@@ -405,6 +405,7 @@ class Participant:
         self._refilled: set[int] = set()
         self._last_say_s = -math.inf
         self._last_command: tuple[str, dict] | None = None
+        self._intruding = False
 
     # ------------------------------------------------------------------ time and body
     def _t(self, now_s: float) -> float:
@@ -566,7 +567,7 @@ class Participant:
         yield _Wait(work_s=before)
         yield from self._intrude(plan)
         self._main_pose = self._working()
-        t = self._go(self._main_pose, self._walk_s(self.station) if plan.intrude_kind == "bin" else 0.7)
+        t = self._go(self._main_pose, self._walk_s(self._main_pose))
         yield _Wait(work_s=t + plan.assembly_s - before)
 
     def _intrude(self, plan: StepPlan) -> Activity:
@@ -583,9 +584,12 @@ class Participant:
             t = self._walk_s(stand)
         self.note("intrude", f"{plan.intrude_kind} to {np.round(target, 2).tolist()}")
         self._main_pose = pose
+        self._intruding = True
         self._go(pose, t)
-        yield _Wait(work_s=t)
-        yield _Wait(until=lambda v: self._abort_intrusion, timeout_s=plan.intrude_s)
+        yield _Wait(until=lambda v: self._abort_intrusion, timeout_s=t)
+        if not self._abort_intrusion:
+            yield _Wait(until=lambda v: self._abort_intrusion, timeout_s=plan.intrude_s)
+        self._intruding = False
 
     def _shelf_trip(self, plan: StepPlan) -> Activity:
         shelf = SHELF_A if plan.shelf_side == 0 else SHELF_B
@@ -743,7 +747,9 @@ class Participant:
             self._say("AMAZON.YesIntent" if "yes" in expected or not expected else "AMAZON.NoIntent", command=False)
 
     def _make_room(self, r: _Reaction) -> Activity:
-        self._abort_intrusion = True
+        if self._intruding:
+            self._abort_intrusion = True
+            self._main_pose = self._working()  # the reach or bin visit is given up: back to the table after
         back = self._stepped_back()
         self.counters["made_room"] += 1
         t = self._go(back, self._walk_s(back))

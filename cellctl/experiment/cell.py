@@ -210,9 +210,7 @@ class VirtualCell:
         from cellctl.gestures.recognizer import GestureRecognizer
         from cellctl.gestures.synthetic import Scene
         from cellctl.loop import model_from_config
-        from cellctl.testing.scenes import make_loop
         from cellctl.voice_api.app import create_app
-        from sim_backend.inprocess import InProcessBackend
         from sim_backend.participant import AlexaChannel, GestureChannel, Participant
 
         self.mode = mode
@@ -227,8 +225,7 @@ class VirtualCell:
         for plan, step in zip(plans, self.scenario.steps, strict=False):
             if plan.missing:
                 self.inventory.stock[(step.bin, step.part)] -= 1  # not there when the robot first looks
-        home = np.asarray(cfg.loop.poses_rad[cfg.task.home_pose], dtype=float)
-        self.backend = InProcessBackend.from_config(cfg, q0_rad=home, tcp_pose=False)
+        self.home_rad = np.asarray(cfg.loop.poses_rad[cfg.task.home_pose], dtype=float)
         self.events = _Sink()
         self.warnings: collections.deque[PredictorWarning] = collections.deque()
         self.predictor = None
@@ -259,8 +256,7 @@ class VirtualCell:
         self._kin = model.workspace()
         self.loop = None
         self.metrics = Metrics(cfg.experiment.alpha_down)
-        t0 = float(self.backend.arm.time_s)
-        self.clock_s = t0
+        t0 = self.clock_s = self._start_robot(cfg)
         voice = AlexaChannel(self.client, TOKEN, self._unix, manager=self.voice.manager,
                              session=f"amzn1.echo-api.session.p{participant_params.participant}-{mode}")
         gestures = GestureChannel(recognizer, Scene.from_config(cfg), self.link.send_gesture_event,
@@ -272,7 +268,24 @@ class VirtualCell:
             parts=[s.part for s in steps], part_bins=[s.bin for s in steps], inventory=self.inventory,
             voice=voice, gestures=gestures, rate_hz=cfg.human.sim_rate_hz, seed=seed, mode=mode,
         )  # fmt: skip
-        self.loop = make_loop(cfg, self.backend, self.participant.source, events=self.events, snapshots=snapshots)
+        self.loop = self._make_loop(cfg, snapshots)
+
+    # ------------------------------------------------------------------ the robot (overridden for real time)
+    def _start_robot(self, cfg: CellConfig) -> float:
+        """Create the robot; returns the clock's value now (virtual: the simulated controller's time)."""
+        from sim_backend.inprocess import InProcessBackend
+
+        self.backend = InProcessBackend.from_config(cfg, q0_rad=self.home_rad, tcp_pose=False)
+        self.period_s = float(self.backend.period_s)
+        return float(self.backend.arm.time_s)
+
+    def _make_loop(self, cfg: CellConfig, snapshots):
+        from cellctl.testing.scenes import make_loop
+
+        return make_loop(cfg, self.backend, self.participant.source, events=self.events, snapshots=snapshots)
+
+    def _close_robot(self) -> None:
+        self.backend.close()
 
     # ------------------------------------------------------------------ clocks and sinks
     def _now(self) -> float:
@@ -308,7 +321,7 @@ class VirtualCell:
 
         cfg = self.config
         loop, task, participant = self.loop, self.task, self.participant
-        period = float(self.backend.period_s)
+        period = self.period_s
         every = max(1, round(cfg.experiment.step_s / period))
         limit_s = float(max_s if max_s is not None else cfg.experiment.max_run_s)
         wall0 = time.perf_counter()
@@ -346,6 +359,9 @@ class VirtualCell:
                     self.progress(elapsed)
                 if task.done and participant.finished_s is not None:
                     break
+                if loop.loop_state == LoopState.FAULT:
+                    error = f"robot fault: {loop.sm.reason} (phase {task.phase.value})"
+                    break
                 if elapsed > limit_s:
                     error = f"not finished after {limit_s:.0f} s of virtual time (phase {task.phase.value})"
                     break
@@ -353,7 +369,7 @@ class VirtualCell:
             log.exception("run failed")
             error = f"{type(exc).__name__}: {exc}"
         finally:
-            self.backend.close()
+            self._close_robot()
             self.client.close()
         return self._result(ticks, time.perf_counter() - wall0, t_start, error)
 
@@ -393,7 +409,7 @@ class VirtualCell:
             missing_parts=sum(plan.missing for plan in self.plans), utterances=len(p.voice.sent),
             gestures=len(gestures.performed) if gestures else 0, gesture_events=len(gestures.events) if gestures else 0,
             fused_commands=len(fused), clarifications=int(self.fusion.stats.get("prompts", 0)),
-            ticks=ticks, virtual_s=ticks * float(self.backend.period_s), wall_s=wall_s, error=error,
+            ticks=ticks, virtual_s=ticks * self.period_s, wall_s=wall_s, error=error,
             extra={"predictor": self.predictor.stats.summary() if self.predictor is not None else None,
                    "voice_errors": p.voice.errors},
         )  # fmt: skip

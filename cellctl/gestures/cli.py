@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="cellctl.toml (default: built-in defaults)")
     p.add_argument("--out", default="gesture_model", help="output directory or .pt path (default: %(default)s)")
     p.add_argument("--clips-per-class", type=int, default=500, help="synthetic training clips per class")
-    p.add_argument("--val-clips-per-class", type=int, default=60, help="synthetic validation clips per class")
+    p.add_argument("--val-clips-per-class", type=int, default=100, help="synthetic validation clips per class")
     p.add_argument("--windows-per-clip", type=int, default=4)
     p.add_argument("--epochs", type=int, default=60, help="maximum epochs")
     p.add_argument("--patience", type=int, default=10, help="early stopping: epochs without a better validation loss")

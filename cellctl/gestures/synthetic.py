@@ -17,8 +17,9 @@ degraded as a landmark model degrades it (``reference/fusion.md`` §11):
   low visibility and invented positions;
 - frame rate (R7): 15-30 fps with jittered intervals and dropped frames.
 
-Per-frame labels: the gesture's id while it is held, 0 (NO_GESTURE) at rest, -1 while the arm moves
-into or out of the gesture (windows ending there are not used for training or scoring).
+Per-frame labels: the gesture's id while it is held; 0 (NO_GESTURE) at rest and during the first half
+of the raise and the second half of the lowering (a moving arm is not a gesture yet); -1 in between
+(windows ending there are not used for training or scoring).
 """
 
 from __future__ import annotations
@@ -577,6 +578,11 @@ def make_clip(
     if phases is not None:
         t_raise, t_hold, t_hold_end, t_rest = phases
         labels[(t >= t_raise) & (t < t_rest)] = -1
+        # An arm on its way up or down is not a gesture yet (a STOP raise passes through a pointing pose):
+        # the first half of the raise and the second half of the lowering count as rest.
+        labels[(t >= t_raise) & (t < t_raise + 0.5 * (t_hold - t_raise))] = 0
+        if np.isfinite(t_rest):
+            labels[(t > t_hold_end + 0.5 * (t_rest - t_hold_end)) & (t < t_rest)] = 0
         labels[(t >= t_hold) & (t <= t_hold_end)] = int(gesture)
     seq = LandmarkSequence(t0_s + t, pose_s, vis, hands_s, present, hands_vis, metric=True)
     return Clip(seq, labels, gesture, str(variant), geometry, person, bool(left_handed), area, target_base, floor)

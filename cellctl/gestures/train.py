@@ -21,7 +21,7 @@ from cellctl.gestures.synthetic import GENERATOR_VERSION, Scene
 @dataclass(frozen=True)
 class TrainSettings:
     clips_per_class: int = 500
-    val_clips_per_class: int = 60
+    val_clips_per_class: int = 100
     windows_per_clip: int = 4
     idle_factor: int = 2  # idle clips per gesture clip
     epochs: int = 60

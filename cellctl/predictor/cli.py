@@ -30,10 +30,12 @@ from cellctl.config import ConfigError, parse_config
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", metavar="SCENARIO", help="scenario file (.toml or .json)")
     parser.add_argument("--config", metavar="FILE", help="cellctl.toml (the scenario's [config] goes over it)")
-    parser.add_argument("--model", choices=("stationary", "constant_velocity"), help="human model (predictor.human_model)")
+    parser.add_argument("--model", choices=("stationary", "constant_velocity"),
+                        help="human model (predictor.human_model)")
     parser.add_argument("--step", type=float, metavar="S", help="virtual step t_sim in seconds (predictor.t_sim_s)")
     parser.add_argument("--no-cutoff", action="store_true", help="evaluate every step (the straightforward forecast)")
-    parser.add_argument("--horizon", type=float, metavar="S", help="virtual seconds to look ahead (predictor.horizon_s)")
+    parser.add_argument("--horizon", type=float, metavar="S",
+                        help="virtual seconds to look ahead (predictor.horizon_s)")
     parser.add_argument("--every", type=float, default=0.25, metavar="S",
                         help="timeline resolution in virtual seconds (default 0.25; 0: every evaluated step)")
     parser.add_argument("--actual", action="store_true",
@@ -108,9 +110,10 @@ def actual_run(scenario, config, max_s: float):
 
 
 def _timeline_rows(result, every_s: float) -> list[dict[str, Any]]:
-    rows, next_t, last_kind = [], -math.inf, None
+    """Timeline points every ``every_s`` of virtual time, and where α moves by 0.1 or the limit changes."""
+    rows, next_t, last_kind, last_alpha = [], -math.inf, None, math.nan
     for p in result.timeline:
-        changed = p.limited_by != last_kind
+        changed = (p.limited_by != last_kind and p.alpha < 0.999) or not abs(p.alpha - last_alpha) < 0.1
         if every_s <= 0.0 or p.t_virt_s >= next_t or changed or p is result.timeline[-1]:
             rows.append({"t_virt_s": p.t_virt_s, "s": p.s, "alpha": p.alpha, "limited_by": p.limited_by,
                          "pair": f"{p.robot_part}~{p.human_part}" if p.robot_part else "",
@@ -118,6 +121,7 @@ def _timeline_rows(result, every_s: float) -> list[dict[str, Any]]:
                          "kind": p.kind, "steps": p.steps})
             if p.t_virt_s >= next_t:
                 next_t = p.t_virt_s + every_s
+            last_alpha = p.alpha
         last_kind = p.limited_by
     return rows
 
@@ -183,7 +187,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _print_text(out: dict, result, warning) -> None:
     p = out["predictor"]
-    print(f"scenario {out['scenario']}: path of {out['path']['waypoints']} waypoints, {out['path']['duration_s']:.3f} s "
+    print(f"scenario {out['scenario']}: path of {out['path']['waypoints']} waypoints, "
+          f"{out['path']['duration_s']:.3f} s "
           f"nominal, robot at s = {out['path']['s0']:.3f} s; person {', '.join(out['human']['parts'])} "
           f"({out['human']['model']}{', moving' if out['human']['moving'] else ''})")
     print(f"forecast: t_sim {p['t_sim_s'] * 1e3:g} ms, cutoff {'on' if p['cutoff'] else 'off'}, rule: loss > "
@@ -192,6 +197,7 @@ def _print_text(out: dict, result, warning) -> None:
     for r in out["timeline"]:
         sep = f"{r['min_separation_m']:.2f}" if r["min_separation_m"] is not None else "-"
         note = {"cruise": f"{r['steps']} steps free at α = 1", "hold": f"held {r['steps']} steps",
+                "certified": f"{r['steps']} steps certified α = 1", "coarse": "coarse step",
                 "free": "no pair can bind"}.get(r["kind"], "")
         print(f"{r['t_virt_s']:9.3f} {r['s']:7.3f} {r['alpha']:6.3f}  {r['limited_by']:<16} {r['pair']:<24} {sep:>6}  "
               f"{note}")
@@ -210,7 +216,9 @@ def _print_text(out: dict, result, warning) -> None:
               f"{warning.robot_part or '?'} ~ {warning.human_part or '?'}"
               f"{' near ' + repr(warning.near_area) if warning.near_area else ''}; min separation "
               f"{warning.min_separation_m:.2f} m; lost {warning.seconds_lost:.2f} s; action {warning.suggested_action}")
-    steps = f"{result.steps_evaluated} evaluated, {result.steps_free} free, {result.steps_skipped} skipped"
+    steps = (f"{result.scaler_calls} scaler calls for {result.steps} steps: {result.steps_evaluated} evaluated, "
+             f"{result.steps_free} free, {result.steps_coarse} coarse, {result.steps_certified} certified in "
+             f"{result.certificates} batches, {result.steps_skipped} skipped")
     print(f"cost: {steps}; {result.wall_s * 1e3:.1f} ms wall for the whole timeline "
           f"({t_virt / max(result.wall_s, 1e-9):.0f}× real time); table {result.extra['table_points']} points")
     if out["until_fire"] is not None:

@@ -21,7 +21,8 @@ Exact skips (``cutoff = true``), each giving the α the scaler would return:
   the acceleration rows round to α = 1 − 1e-16 or so; α ≥ 1 − ``CRUISE_TOL`` counts as 1.)
 - **free step**: in such a cell off the cruise (recovering from a slowdown) the scaler is called
   with no human parts — the joint rows alone give the same α.
-- **certified cruise**: at α = 1 through cells the table cannot free, a batch of the next K steps
+- **certified cruise** (when it pays: with the numpy scaler, not with a compiled one — timed once
+  at construction): at α = 1 through cells the table cannot free, a batch of the next K steps
   (K adaptive, up to ``CERT_MAX_STEPS``) is checked in *one* scaler call: the K configurations'
   capsules (exact forward kinematics at each s_k) stacked into one :class:`CapsuleState` whose
   Jacobians are pre-multiplied by each step's q'(s_k) — by the CapsuleState contract the scaler
@@ -32,13 +33,15 @@ Exact skips (``cutoff = true``), each giving the α the scaler would return:
   same inputs, hence the same output, until the predicted person changes; those steps are
   counted in one go.
 
-One documented approximation, **crawl steps** (``crawl_step_s`` > ``t_sim``; 0 turns it off):
-when the SSM row holds the virtual robot below ``crawl_alpha`` (a person in the way: α decays
-towards 0 as the robot creeps up to the protective distance, often for the whole horizon), the
-pass takes steps of ``crawl_step_s`` with a second scaler whose acceleration rows use that step.
-It leaves the crawl (back to ``t_sim``, same state) as soon as α rises above ``crawl_alpha``,
-another row limits, the latch sets, or the predicted person changes within the step. Its effect
-on the verdict and on T_virt is measured in the tests and ``benchmarks/predictor.py``.
+One documented approximation, **coarse steps** (``coarse_step_s`` > ``t_sim``; 0 turns it off):
+while the SSM row holds the virtual robot below ``coarse_alpha`` (a person in the way: the robot
+slows, then creeps up to the protective distance, often for the whole horizon), the pass takes
+steps of ``coarse_step_s`` with a second scaler whose acceleration rows use that step (the
+reference's recommendation of 10–20 ms for t_sim, applied only there). It returns to ``t_sim``
+(same state) as soon as α rises above ``coarse_alpha``, another row limits, the latch sets, or
+the predicted person changes within the step. Where the slowdown starts is found at ``t_sim``
+(coarse steps begin only below ``coarse_alpha``); the effect on when the rule fires and on T_virt
+is measured in the tests and ``benchmarks/predictor.py``.
 
 ``cutoff = false`` evaluates every step (the straightforward forecast, kept for validation and
 for the benchmark's comparison).
@@ -63,7 +66,8 @@ STATUSES = ("warn", "deferred", "completed", "horizon")
 _END_EPS_S = 1e-9
 CRUISE_TOL = 1e-9  # α within this of 1 counts as 1 (the acceleration rows at the plan's own limit round)
 DIP_TOL = 1e-6  # α below 1 − this counts as slowed at all
-CRAWL_REENTRY_STEPS = 10
+COARSE_REENTRY_STEPS = 10
+ENVELOPE_S = 0.25  # the cutoff covers a moving prediction this long at once
 CERT_MAX_STEPS = 32
 _NOBODY = HumanState(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), STAMP_S)
 
@@ -80,7 +84,7 @@ class TimelinePoint:
     human_part: str = ""
     min_separation_m: float = math.inf
     steps: int = 1
-    kind: str = "step"  # "step", "free" (no pair can bind), "cruise" (skipped), "hold" (fixed point), "crawl"
+    kind: str = "step"  # "step", "free" (no pair can bind), "cruise" (skipped), "hold" (fixed point), "coarse"
 
 
 @dataclass(frozen=True)
@@ -114,7 +118,7 @@ class ForecastResult:
     steps_free: int
     steps_skipped: int
     wall_s: float
-    steps_crawl: int = 0  # crawl steps taken (each lasting crawl_step_s)
+    steps_coarse: int = 0  # coarse steps taken (each lasting coarse_step_s)
     steps_certified: int = 0  # steps proven α = 1 by batch certificates
     certificates: int = 0  # batch certificate calls (each one scaler call)
     fired_at_s: float | None = None  # virtual time at which the rule fired
@@ -128,7 +132,7 @@ class ForecastResult:
 
     @property
     def scaler_calls(self) -> int:
-        return self.steps_evaluated + self.steps_free + self.steps_crawl + self.certificates
+        return self.steps_evaluated + self.steps_free + self.steps_coarse + self.certificates
 
     @property
     def completed(self) -> bool:
@@ -157,14 +161,18 @@ class Forecaster:
         self.slowdown_alpha = float(p.slowdown_alpha)
         self.grid_step_s = float(p.grid_step_s)
         self.cutoff = bool(p.cutoff)
-        self.crawl_alpha = float(p.crawl_alpha)
-        self.crawl_dt = float(p.crawl_step_s) if p.crawl_step_s > self.dt else 0.0
+        self.coarse_alpha = float(p.coarse_alpha)
+        self.coarse_dt = float(p.coarse_step_s) if p.coarse_step_s > self.dt else 0.0
         self.cert_scaler = SafetyScaler(model, params, HumanRules.from_config(config.human), "closed_form")
+        # The scaler names the reported pair by capsule index; a stacked batch has CERT_MAX_STEPS× the capsules.
+        # (Asked of the safety module: accept any capsule count in scale_capsules' report.)
+        self.cert_scaler._robot_names = tuple(model.capsule_names) * CERT_MAX_STEPS
         self._cert_kin = model.workspace()
-        self.crawl_scaler = None
-        if self.crawl_dt:
-            crawl_params = dataclasses.replace(params, t_ctrl_s=self.crawl_dt)
-            self.crawl_scaler = SafetyScaler(model, crawl_params, HumanRules.from_config(config.human),
+        self.certify = _certificates_pay(model, self.scaler, self._cert_kin)
+        self.coarse_scaler = None
+        if self.coarse_dt:
+            coarse_params = dataclasses.replace(params, t_ctrl_s=self.coarse_dt)
+            self.coarse_scaler = SafetyScaler(model, coarse_params, HumanRules.from_config(config.human),
                                              solver or config.ssm.solver)
 
     def table(self, path) -> PathTable:
@@ -172,27 +180,27 @@ class Forecaster:
         return PathTable(path, self.model, self.model.limits, self.params, self.grid_step_s)
 
     def run(self, table: PathTable, s0: float, qd0_rad_s, human: HumanForecast, *, record: bool = False,
-            run_to_end: bool = False, cutoff: bool | None = None, crawl: bool = True) -> ForecastResult:
+            run_to_end: bool = False, cutoff: bool | None = None, coarse: bool = True) -> ForecastResult:
         """One pass from ``(s0, q̇0)``; ``run_to_end`` keeps rolling after the rule fired (for the timeline).
 
-        ``cutoff`` overrides ``predictor.cutoff``; ``crawl = False`` turns the crawl steps off.
+        ``cutoff`` overrides ``predictor.cutoff``; ``coarse = False`` turns the coarse steps off.
         """
         return _Pass(self, table, s0, qd0_rad_s, human, record, run_to_end,
-                     self.cutoff if cutoff is None else cutoff, crawl and self.crawl_scaler is not None).run()
+                     self.cutoff if cutoff is None else cutoff, coarse and self.coarse_scaler is not None).run()
 
 
 class _Pass:
     """The state of one pass (kept out of :class:`Forecaster` so that a pass is re-entrant)."""
 
     def __init__(self, fc: Forecaster, table: PathTable, s0, qd0, human: HumanForecast, record, run_to_end, cutoff,
-                 crawl):
+                 coarse):
         self.fc, self.table, self.human = fc, table, human
         self.s_end = table.s_end
         self.s0 = min(max(float(s0), 0.0), self.s_end)
         self.qd0 = np.asarray(qd0, dtype=float).reshape(6)
         self.record, self.run_to_end = record, run_to_end
         self.cutoff = cutoff and table.bounded
-        self.crawl = crawl
+        self.coarse = coarse
         self.timeline: list[TimelinePoint] = []
         self.t_rem = self.s_end - self.s0
         self.min_alpha = 1.0
@@ -200,8 +208,10 @@ class _Pass:
         self.slowdown: Slowdown | None = None
         self.first_dip: Slowdown | None = None
         self.fired_at: float | None = None
-        self.n_eval = self.n_free = self.n_skip = self.n_crawl = self.n_cert = self.n_cert_calls = 0
+        self.n_eval = self.n_free = self.n_skip = self.n_coarse = self.n_cert = self.n_cert_calls = 0
         self.cert_k = 8
+        self._env: tuple | None = None
+        self.cert_speed = 0.5 * float(fc.model.limits.qd_max_rad_s[0])
 
     def run(self) -> ForecastResult:
         fc, table, path, rule = self.fc, self.table, self.table.path, self.fc.rule
@@ -210,9 +220,9 @@ class _Pass:
         scaler.reset()
         t_start = time.perf_counter()
         s, qd, t, delay = s0, self.qd0, 0.0, 0.0
-        cruising = qd_stale = crawling = False
-        crawl_dt, crawler = fc.crawl_dt, fc.crawl_scaler
-        crawl_after = -math.inf
+        cruising = qd_stale = coarse_mode = False
+        coarse_dt, coarse_scaler = fc.coarse_dt, fc.coarse_scaler
+        coarse_after = -math.inf
         status = None
         while True:
             if s >= s_end - _END_EPS_S:
@@ -222,14 +232,14 @@ class _Pass:
                 status = status or "horizon"
                 break
             human, valid_until = self.human.at(t)
-            if crawling:
-                step = self._crawl_step(s, qd, t, human, valid_until)
+            if coarse_mode:
+                step = self._coarse_step(s, qd, t, human, valid_until)
                 if step is None:
-                    crawling = False
-                    crawl_after = t + CRAWL_REENTRY_STEPS * dt  # hysteresis: some fine steps before trying again
+                    coarse_mode = False
+                    coarse_after = t + COARSE_REENTRY_STEPS * dt  # hysteresis: some fine steps before trying again
                 else:
                     alpha, qd, s = step
-                    t += crawl_dt
+                    t += coarse_dt
                     delay = t - (s - s0)
                     if status is None and rule.fires(t, delay, self.t_rem):
                         status = self._fire(t)
@@ -250,7 +260,7 @@ class _Pass:
                         if not self.run_to_end:
                             break
                     continue
-                n = self._certified_steps(s, t, human, valid_until, delay) if self.cutoff else 0
+                n = self._certified_steps(s, t, human, valid_until, delay) if self.cutoff and fc.certify else 0
                 if n > 0:
                     if self.record:
                         self.timeline.append(TimelinePoint(t, s, 1.0, "none", steps=n, kind="certified"))
@@ -268,7 +278,11 @@ class _Pass:
                 qd, qd_stale = prev.dq_ds * prev.s_dot_nom, False
             point = path.at(s)
             d = point.dq_ds * point.s_dot_nom
-            free = self.cutoff and table.is_free(human, table.cell_of(s))
+            if self.cutoff:
+                env_state, inflate = self._envelope(t, human)
+                free = table.is_free(env_state, table.cell_of(s), inflate)
+            else:
+                free = False
             latched_before = scaler.latched
             res = scaler.scale(point.q_rad, qd, d, _NOBODY if free else human, STAMP_S)
             if free:
@@ -286,10 +300,10 @@ class _Pass:
             s, t = s_next, t + dt
             delay = t - (s - s0)
             cruising = self.cutoff and alpha >= 1.0 - CRUISE_TOL and not scaler.latched
-            if (self.crawl and not free and alpha < fc.crawl_alpha and res.limited_by == "ssm" and not scaler.latched
-                    and t + crawl_dt <= valid_until and t >= crawl_after):
-                crawling = True
-                crawler.reset()
+            if (self.coarse and not free and alpha < fc.coarse_alpha and res.limited_by == "ssm" and not scaler.latched
+                    and t + coarse_dt <= valid_until and t >= coarse_after):
+                coarse_mode = True
+                coarse_scaler.reset()
             if status is None and rule.fires(t, delay, self.t_rem):
                 status = self._fire(t)
                 if not self.run_to_end:
@@ -313,34 +327,37 @@ class _Pass:
             threshold_s=rule.loss_threshold_s(self.t_rem), s0=s0, s_final=s, min_alpha=self.min_alpha,
             min_separation_m=self.min_sep, slowdown=self.slowdown or self.first_dip, human_model=self.human.name,
             steps_evaluated=self.n_eval, steps_free=self.n_free, steps_skipped=self.n_skip, wall_s=wall,
-            steps_crawl=self.n_crawl, steps_certified=self.n_cert, certificates=self.n_cert_calls,
+            steps_coarse=self.n_coarse, steps_certified=self.n_cert, certificates=self.n_cert_calls,
             fired_at_s=self.fired_at, timeline=tuple(self.timeline),
             extra={"table_points": table.points_evaluated, "cutoff": self.cutoff, "t_sim_s": dt,
-                   "crawl_step_s": fc.crawl_dt if self.crawl else 0.0},
+                   "coarse_step_s": fc.coarse_dt if self.coarse else 0.0},
         )  # fmt: skip
 
     # ------------------------------------------------------------------------------ helpers
-    def _crawl_step(self, s: float, qd: np.ndarray, t: float, human: HumanState, valid_until: float):
-        """One crawl step ``(α, q̇, s)``, or None to leave the crawl (nothing applied)."""
+    def _coarse_step(self, s: float, qd: np.ndarray, t: float, human: HumanState, valid_until: float):
+        """One coarse step ``(α, q̇, s)``, or None to return to t_sim (nothing applied)."""
         fc = self.fc
-        if t + fc.crawl_dt > valid_until:
+        if t + fc.coarse_dt > valid_until:
             return None
         point = self.table.path.at(s)
         d = point.dq_ds * point.s_dot_nom
-        res = fc.crawl_scaler.scale(point.q_rad, qd, d, human, STAMP_S)
+        res = fc.coarse_scaler.scale(point.q_rad, qd, d, human, STAMP_S)
         alpha = res.alpha
-        if res.limited_by != "ssm" or alpha >= fc.crawl_alpha or fc.crawl_scaler.latched or alpha <= 0.0:
+        if res.limited_by != "ssm" or alpha >= fc.coarse_alpha or fc.coarse_scaler.latched or alpha <= 0.0:
             return None
-        self.n_crawl += 1
-        self._note(t, s, alpha, res, human, False, kind="crawl")
-        return alpha, alpha * d, min(s + point.s_dot_nom * alpha * fc.crawl_dt, self.s_end)
+        self.n_coarse += 1
+        self._note(t, s, alpha, res, human, False, kind="coarse")
+        return alpha, alpha * d, min(s + point.s_dot_nom * alpha * fc.coarse_dt, self.s_end)
 
     def _cruise_steps(self, s: float, t: float, human: HumanState, valid_until: float, delay: float) -> int:
-        """Steps k = 0.. at α = 1 whose s_k = s + k·dt lie in free cells and share ``human``."""
+        """Steps k = 0.. at α = 1 whose s_k = s + k·dt lie in cells free for the person's envelope."""
         table, dt = self.table, self.fc.dt
-        reach_s = (valid_until - t) + dt if math.isfinite(valid_until) else self.s_end - s
+        envelope, valid_until, inflate = self.human.envelope(t, ENVELOPE_S)
         c = table.cell_of(s)
-        c_stop = table.free_run_end(c, human, int(reach_s / table.h) + 2)
+        if not table.is_free(envelope, c, inflate):
+            return 0
+        reach_s = (valid_until - t) + dt if math.isfinite(valid_until) else self.s_end - s
+        c_stop = table.free_run_end(c, envelope, int(reach_s / table.h) + 2, inflate)
         s_stop = math.inf if c_stop >= table.n_cells else c_stop * table.h
         n = _count_below(s, s_stop, dt)
         n = min(n, _count_below(t, valid_until, dt), _count_below(t, self.fc.horizon_s, dt),
@@ -368,12 +385,12 @@ class _Pass:
             d = point.dq_ds * point.s_dot_nom
             a.append(caps.a_m)
             b.append(caps.b_m)
-            jv.append(caps.jv @ d)
-            jw.append(caps.jw @ d)
+            jv.append(caps.jv @ (d / self.cert_speed))
+            jw.append(caps.jw @ (d / self.cert_speed))
         stacked = CapsuleState(np.concatenate(a), np.concatenate(b), np.tile(self.table.radius_m, k),
                                _first_column(np.concatenate(jv)), _first_column(np.concatenate(jw)))
         unit = np.zeros(6)
-        unit[0] = 1.0
+        unit[0] = self.cert_speed  # slack joint rows: half the joint's speed limit, no acceleration
         fc.cert_scaler.reset()
         res = fc.cert_scaler.scale_capsules(stacked, unit, unit, human, STAMP_S)
         self.n_cert_calls += 1
@@ -382,6 +399,15 @@ class _Pass:
             return k
         self.cert_k = max(1, self.cert_k // 4)
         return 0
+
+    def _envelope(self, t: float, human: HumanState) -> tuple[HumanState, float]:
+        """The envelope state and inflation for the free test of one step (cached over the window)."""
+        cached = self._env
+        if cached is not None and cached[0] <= t < cached[1]:
+            return cached[2], cached[3]
+        state, until, inflate = self.human.envelope(t, ENVELOPE_S)
+        self._env = (t, until, state, inflate)
+        return state, inflate
 
     def _held_steps(self, t: float, valid_until: float, delay: float, armed: bool) -> int:
         dt = self.fc.dt
@@ -411,6 +437,31 @@ class _Pass:
         slowdown = self.slowdown or self.first_dip
         lead = slowdown.t_virt_s if slowdown is not None else t
         return "warn" if self.fc.rule.lead_ok(lead) else "deferred"
+
+
+def _certificates_pay(model, scaler: SafetyScaler, kin) -> bool:
+    """Whether a batch certificate (forward kinematics per step, one scaler call per batch) is cheaper
+    than one scaler call per step: it is with the numpy scaler, not with a compiled one whose call
+    costs about one forward-kinematics evaluation. Timed once (a few ms); both choices are exact."""
+    q = np.array([0.3, -1.2, 1.5, -1.6, -1.57, 0.0])
+    d = np.full(6, 0.1)
+    far = HumanState.capsules({"torso": ([2.5, 2.5, 0.0], [2.5, 2.5, 1.0], 0.2)}, STAMP_S)
+    scaler.scale(q, d, d, far, STAMP_S)  # warm (a compiled engine compiles or loads here)
+    kin.capsule_state(q)
+
+    def best(fn) -> float:
+        out = math.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(10):
+                fn()
+            out = min(out, time.perf_counter() - t0)
+        return out
+
+    fk = best(lambda: kin.capsule_state(q))
+    call = best(lambda: scaler.scale(q, d, d, far, STAMP_S))
+    scaler.reset()
+    return 2.0 * fk < call
 
 
 def _first_column(v: np.ndarray) -> np.ndarray:

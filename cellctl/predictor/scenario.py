@@ -50,7 +50,8 @@ def _parts(raw: Any, key: str) -> tuple[tuple[str, ...], np.ndarray, np.ndarray,
             raise ScenarioError(f"{k}: expected a table with a_m, b_m, radius_m")
         unknown = set(part) - {"name", "a_m", "b_m", "radius_m", "velocity_m_s"}
         if unknown:
-            raise ScenarioError(f"{k}.{sorted(unknown)[0]}: unknown key (known: name, a_m, b_m, radius_m, velocity_m_s)")
+            raise ScenarioError(f"{k}.{sorted(unknown)[0]}: unknown key "
+                                "(known: name, a_m, b_m, radius_m, velocity_m_s)")
         names.append(str(part.get("name", f"part{i}")))
         a.append(_vec(part.get("a_m"), f"{k}.a_m"))
         b.append(_vec(part.get("b_m", part.get("a_m")), f"{k}.b_m"))
@@ -238,7 +239,8 @@ def load_scenario(path: str | Path) -> Scenario:
     try:
         raw = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ScenarioError(f"{path}: not valid {'JSON' if path.suffix.lower() == '.json' else 'TOML'}: {exc}") from None
+        kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
+        raise ScenarioError(f"{path}: not valid {kind}: {exc}") from None
     return parse_scenario(raw, path.stem)
 
 

@@ -20,6 +20,8 @@ and keeps rigorous bounds per grid cell ``[s_i, s_i+1]`` (width h) and robot cap
 **The cutoff** (:meth:`PathTable.free_cells`): a robot–human pair *cannot bind* in a cell when
 
 - its separation lower bound ``sep_lb = dist(at s_i) − radii − rho`` is positive, and
+- (a person predicted to move within a window: ``sep_lb`` and the human ball also lose the
+  distance the prediction can cover in it)
 - the SSM bound at ``sep_lb`` (monotone increasing in the separation; evaluated with the largest
   human speed the scaler could use, ``max(v_human, |v_part|)``, against which it is decreasing)
   is at least ``max(a_ub, resume_margin)``, where ``a_ub`` bounds the approach speed
@@ -99,6 +101,7 @@ class PathTable:
         self.bounded = True  # False once a sample breaks the limits the bounds assume: no cutoff then
         self.points_evaluated = 0
         self._free_human: HumanState | None = None
+        self._free_inflate = 0.0
         self._free = np.zeros(self.n_cells, dtype=np.int8)  # 0 unknown, 1 free, 2 not free
 
     def capsule_state_at(self, s: float):
@@ -147,7 +150,8 @@ class PathTable:
         if not idx.size:
             return
         h = self.h
-        a_bar = np.minimum(self._a_max, np.maximum(np.abs(self.ddq[idx]), np.abs(self.ddq[idx + 1])) + self._j_max * h / 2)
+        ddq_ends = np.maximum(np.abs(self.ddq[idx]), np.abs(self.ddq[idx + 1]))
+        a_bar = np.minimum(self._a_max, ddq_ends + self._j_max * h / 2)
         q_bar = np.maximum(np.abs(self.dq[idx]), np.abs(self.dq[idx + 1])) + a_bar * h / 2  # (n, 6)
         d = self._d[None, :, None, :]  # (1, R, 1, 6): chain bounds of the distance from each joint origin
         q_b = q_bar[:, None, None, :]
@@ -168,25 +172,27 @@ class PathTable:
         self._done_cells[idx] = True
 
     # ------------------------------------------------------------------------------- cutoff
-    def free_cells(self, human: HumanState, c0: int, c1: int) -> np.ndarray:
+    def free_cells(self, human: HumanState, c0: int, c1: int, inflate_m: float = 0.0) -> np.ndarray:
         """Whether each cell in ``[c0, c1)`` is free of pairs that could bind (bool array).
 
-        Cached per human state object (the forecast uses one at a time).
+        ``inflate_m``: the person's capsules may be anywhere within this distance of ``human``'s (a
+        moving prediction over a window), at speeds up to its parts' speeds. Cached per
+        (state object, inflation): the forecast uses one at a time.
         """
         c0, c1 = max(0, c0), min(self.n_cells, c1)
-        if human is not self._free_human:
-            self._free_human = human
+        if human is not self._free_human or inflate_m != self._free_inflate:
+            self._free_human, self._free_inflate = human, inflate_m
             self._free[:] = 0
         unknown = np.flatnonzero(self._free[c0:c1] == 0) + c0
         if unknown.size and self.bounded:
             self.ensure(int(unknown[0]), int(unknown[-1]) + 1)
-            self._free[unknown] = np.where(self._free_mask(human, unknown), 1, 2)
+            self._free[unknown] = np.where(self._free_mask(human, unknown, inflate_m), 1, 2)
         if not self.bounded:  # a sample broke the limits the bounds rely on: nothing is free
             self._free[:] = 2
             return np.zeros(c1 - c0, dtype=bool)
         return self._free[c0:c1] == 1
 
-    def _free_mask(self, human: HumanState, idx: np.ndarray) -> np.ndarray:
+    def _free_mask(self, human: HumanState, idx: np.ndarray, inflate_m: float = 0.0) -> np.ndarray:
         if human.n_parts == 0:
             return np.ones(idx.size, dtype=bool)
         p = self.params
@@ -194,14 +200,15 @@ class PathTable:
         rho = self.rho[idx]  # (n, R)
         dist, *_ = closest_points_segments(a_r[:, :, None, :], b_r[:, :, None, :], human.a_m[None, None],
                                            human.b_m[None, None])  # (n, R, H)
-        sep_lb = dist - self.radius_m[None, :, None] - human.radius_m[None, None, :] - rho[:, :, None]
+        sep_lb = dist - self.radius_m[None, :, None] - human.radius_m[None, None, :] - rho[:, :, None] - inflate_m
         v_h = np.full(human.n_parts, p.v_human_m_s)  # the scaler uses max(v_human, speed towards the robot)
         if human.velocity_m_s is not None:
             v_h = np.maximum(v_h, np.sqrt(np.einsum("ij,ij->i", human.velocity_m_s, human.velocity_m_s)))
         v_lim = p.bound(np.maximum(sep_lb, 0.0), v_h[None, None, :])
         # cone of normals: from the robot capsule's ball to the human capsule's ball
         m_r, half_r = 0.5 * (a_r + b_r), 0.5 * np.linalg.norm(b_r - a_r, axis=-1) + rho  # (n, R, 3), (n, R)
-        m_h, half_h = 0.5 * (human.a_m + human.b_m), 0.5 * np.linalg.norm(human.b_m - human.a_m, axis=-1)
+        m_h = 0.5 * (human.a_m + human.b_m)
+        half_h = 0.5 * np.linalg.norm(human.b_m - human.a_m, axis=-1) + inflate_m
         axis = m_h[None, None] - m_r[:, :, None]  # (n, R, H, 3)
         centre_d = np.sqrt(np.einsum("nrhk,nrhk->nrh", axis, axis))
         ratio = (half_r[:, :, None] + half_h[None, None]) / np.maximum(centre_d, 1e-300)
@@ -217,21 +224,21 @@ class PathTable:
         ok = (sep_lb > _ABS_SLACK) & (v_lim > 0.0) & (v_lim >= need)
         return ok.all(axis=(1, 2))
 
-    def is_free(self, human: HumanState, c: int) -> bool:
+    def is_free(self, human: HumanState, c: int, inflate_m: float = 0.0) -> bool:
         """:meth:`free_cells` for one cell, with a fast path for cells already decided."""
-        if human is self._free_human:
+        if human is self._free_human and inflate_m == self._free_inflate:
             state = self._free[c]
             if state:
                 return state == 1
-        return bool(self.free_cells(human, c, c + 1)[0])
+        return bool(self.free_cells(human, c, c + 1, inflate_m)[0])
 
-    def free_run_end(self, c: int, human: HumanState, max_cells: int) -> int:
+    def free_run_end(self, c: int, human: HumanState, max_cells: int, inflate_m: float = 0.0) -> int:
         """The first cell index ≥ c that is not free (at most ``c + max_cells``)."""
         end = min(self.n_cells, c + max(1, max_cells))
         k = c
         while k < end:
             stop = min(end, k + CHUNK_CELLS)
-            free = self.free_cells(human, k, stop)
+            free = self.free_cells(human, k, stop, inflate_m)
             blocked = np.flatnonzero(~free)
             if blocked.size:
                 return k + int(blocked[0])

@@ -105,8 +105,9 @@ class VirtualCell:
                 warning = self.service.on_snapshot(snapshot)
                 if warning is not None:
                     self.warnings.put(warning)
-        if loop.last_warning is not None and (not self.run.warnings or self.run.warnings[-1][1] is not loop.last_warning):
-            self.run.warnings.append((loop.now_s, loop.last_warning))
+        last = loop.last_warning
+        if last is not None and (not self.run.warnings or self.run.warnings[-1][1] is not last):
+            self.run.warnings.append((loop.now_s, last))
 
     def run_until(self, done, max_s: float) -> bool:
         """Step until ``done(cell)`` or ``max_s`` of virtual time; True if ``done`` held."""

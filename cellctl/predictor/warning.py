@@ -143,7 +143,8 @@ def compose_warning(result: ForecastResult, table: PathTable, trajectory_id: int
 def warning_text(action: str, area: str | None, slowdown_in_s: float, seconds_lost: float, at_least: bool) -> str:
     """The spoken question, short enough for a voice prompt."""
     where = f"near the {area} area" if area else "where you are"
-    when = f"in about {max(1, round(slowdown_in_s))} seconds" if slowdown_in_s >= 0.75 else "now"
+    secs = max(1, round(slowdown_in_s))
+    when = f"in about {secs} second{'s' if secs != 1 else ''}" if slowdown_in_s >= 0.75 else "now"
     lost = max(1, round(seconds_lost))
     cost = f"{'at least ' if at_least else ''}{lost} second{'s' if lost != 1 else ''}"
     if action == "wait":

@@ -23,6 +23,11 @@ Policy, in order:
 
 α is never above 1 and never a held previous value.
 
+Engines: the numpy code in this module is the reference implementation; with ``engine="numba"`` (the
+default where numba is installed) the closed-form path runs as one compiled call of
+:mod:`cellctl.safety.kernels` (FK, pairs, rows, bounds, policy, LP) with the same numbers and the same
+decisions, cross-checked in the tests. ``solver="piqp"`` always uses the numpy rows.
+
 Human speed: each pair uses ``max(v_human, speed of that human part towards the robot)`` when the
 state carries measured velocities: the configured ISO speed is the floor, a faster measured approach
 raises it, a receding person never relaxes it (safety.md §2.4).
@@ -30,6 +35,7 @@ raises it, a receding person never relaxes it (safety.md §2.4).
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -41,6 +47,9 @@ from cellctl.safety.human import HumanRules, HumanState, check_human
 from cellctl.safety.lp import ZERO_ROW_TOL, PiqpLp, closed_form_rows
 from cellctl.safety.ssm import INSIDE, SsmParams, speed_bound
 
+log = logging.getLogger(__name__)
+
+ENGINES = ("auto", "numba", "numpy")
 LIMITED_BY = ("none", "ssm", "velocity", "acceleration", "human_invalid", "protective_stop", "solver_error")
 TANGENTIAL_TOL_M_S = 1e-9  # J_ri·d above −this counts as approaching or tangential
 _COINCIDENT_M = 1e-12
@@ -128,9 +137,16 @@ class SafetyScaler:
     Not thread-safe (it owns a kinematics work buffer); create one per thread or process.
     """
 
-    def __init__(self, model: RobotModel, params: SsmParams, rules: HumanRules, solver: str = "closed_form") -> None:
+    def __init__(self, model: RobotModel, params: SsmParams, rules: HumanRules, solver: str = "closed_form",
+                 engine: str = "auto") -> None:
+        """``engine``: ``"numba"`` (compiled kernels; compiled or loaded from the on-disk cache and run
+        once here, so the first tick is not slow), ``"numpy"`` (the reference implementation), or
+        ``"auto"`` (numba where it imports, else numpy with a warning). The PIQP solver always runs on
+        the numpy rows. :attr:`engine` tells which one is in use."""
         if solver not in ("closed_form", "piqp"):
             raise ValueError(f"ssm.solver: unknown solver {solver!r} (closed_form or piqp)")
+        if engine not in ENGINES:
+            raise ValueError(f"safety engine: unknown engine {engine!r} (one of {', '.join(ENGINES)})")
         self.model = model
         self.params = params
         self.rules = rules
@@ -167,6 +183,10 @@ class SafetyScaler:
         self._human_obj: HumanState | None = None
         self._human_side: tuple | None = None
         self._fresh_caps: CapsuleState | None = None
+        self._kernels = None
+        self.engine = "numpy"
+        if solver == "closed_form" and engine != "numpy":
+            self._setup_kernels(engine == "numba")
 
     @classmethod
     def from_config(cls, model: RobotModel, config) -> SafetyScaler:
@@ -187,6 +207,8 @@ class SafetyScaler:
         """α at configuration ``q_rad`` with measured ``qd_rad_s`` and path velocity ``qd_path_rad_s``
         (``q'(s)·ṡ_nom``, the joint velocity at α = 1), for the human state at time ``now_s``."""
         q = np.asarray(q_rad, dtype=float)
+        if self._serial_chain and q.shape == (6,):  # the kernel checks that q is finite
+            return self._scale_compiled(q, qd_rad_s, qd_path_rad_s, human, now_s)
         if q.shape != (6,) or not math.isfinite(q.sum()):
             return self._error(f"non-finite or malformed joint position (shape {q.shape})")
         caps = self._kin.capsule_state(q)
@@ -213,6 +235,8 @@ class SafetyScaler:
         invalid = check_human(human, now_s, self.rules)
         if invalid is not None:
             return self._stop_result("human_invalid", qd, d, None, -1, f"human invalid: {invalid}")
+        if self._kernels is not None:
+            return self._run_kernel(caps, qd, d, human)
         if human.n_parts == 0:
             return self._solve(qd, d, None)
         pairs = self._pairs(caps, d, human)
@@ -230,6 +254,125 @@ class SafetyScaler:
         names = tuple(human.part_name(i) for i in range(human.n_parts))
         return PairRows(self._robot_names, names, geo.separation_m, approach, v_lim, geo.contact, geo.lam,
                         geo.c_robot_m, geo.c_human_m, geo.normal)
+
+    # ---------------------------------------------------------------------------------- compiled engine
+    def _setup_kernels(self, required: bool) -> None:
+        """Import, compile (or load from numba's on-disk cache) and run the kernel once."""
+        try:
+            from cellctl.safety import kernels
+        except ImportError as exc:  # numba missing or broken on this platform
+            if required:
+                raise ImportError(f"safety engine 'numba' requested but numba cannot be imported: {exc}") from exc
+            log.warning("numba cannot be imported (%s): the safety layer runs its numpy reference (slower)", exc)
+            return
+        k = kernels
+        model, p = self.model, self.params
+        caps = model.capsules
+        chain = _serial_rz_chain(model)
+        jp_rot, jp_pos = chain if chain is not None else (np.zeros((6, 3, 3)), np.zeros((6, 3)))
+        prm = np.array([self._two_a, self._k0, self._k1, self._den0, p.margin_m, p.v_human_m_s, p.a_brake_m_s2,
+                        p.t_react_s, p.min_protective_distance_m, p.resume_margin_m_s])
+        self._k_model = k.model_vector(
+            jp_rot, jp_pos, prm, self._qd_max, self._qdd_dt, [c.body for c in caps],
+            np.reshape([c.a_local_m for c in caps], (-1, 3)), np.reshape([c.b_local_m for c in caps], (-1, 3)),
+            [c.radius_m for c in caps], self._inv_len_sq)
+        self._k_x = np.zeros(18)  # q, q̇, d: a writable, contiguous copy (one compiled signature)
+        self._k_q, self._k_qd, self._k_d = self._k_x[:6], self._k_x[6:12], self._k_x[12:]
+        self._k_out = np.zeros(k.N_OUT)
+        self._k_no_caps = np.zeros((0, k.N_CAPS_COLS))
+        self._k_human: tuple | None = None
+        self._k_latched_reason = f"protective stop latched until v_lim >= {p.resume_margin_m_s:.3f} m/s"
+        self._kernels = k
+        self.engine = "numba"
+        self._warm_up(chain is not None)
+        self._serial_chain = chain is not None
+
+    _serial_chain = False  # class default: the numpy engine (and a non-serial model) use Kinematics
+
+    def _warm_up(self, serial: bool) -> None:
+        """Run the kernel once per mode with the runtime types (compiles or loads the cache; no state change)."""
+        k = self._kernels
+        human = k.human_table([[1.0, 0.0, 0.5], [2.0, 0.5, 0.5]], [[1.1, 0.1, 0.6], [2.0, 0.5, 0.5]], [0.1, 0.1], None)
+        n_r = len(self.model.capsules)
+        caps = k.caps_table(np.zeros((n_r, 3)), np.ones((n_r, 3)), np.full(n_r, 0.1), np.full(n_r, -1.0),
+                            np.zeros((n_r, 3, 6)), np.zeros((n_r, 3, 6)))
+        out = np.zeros(k.N_OUT)
+        for use_fk in (True, False) if serial else (False,):
+            k.evaluate(use_fk, np.zeros(18), self._k_model, caps, human, use_fk, False, out)
+
+    def _human_table(self, human: HumanState) -> tuple[HumanState, np.ndarray, bool]:
+        """The kernel's human table, cached per (immutable, already validated) human state."""
+        cached = self._k_human
+        if cached is not None and cached[0] is human:
+            return cached
+        table = self._kernels.human_table(human.a_m, human.b_m, human.radius_m, human.velocity_m_s)
+        cached = (human, table, human.velocity_m_s is not None)
+        self._k_human = cached
+        return cached
+
+    def _scale_compiled(self, q: np.ndarray, qd_rad_s, qd_path_rad_s, human, now_s: float) -> ScalingResult:
+        """:meth:`scale` on the compiled engine. The kernel checks q and q̇/d for finiteness; every rarer
+        branch takes the reference's path so that the checks keep their order and messages."""
+        qd = np.asarray(qd_rad_s, dtype=float)
+        d = np.asarray(qd_path_rad_s, dtype=float)
+        if qd.shape != (6,) or d.shape != (6,) or not math.isfinite(now_s):
+            return self._scale_reference(q, qd_rad_s, qd_path_rad_s, human, now_s)
+        if check_human(human, now_s, self.rules) is not None:
+            return self._scale_reference(q, qd_rad_s, qd_path_rad_s, human, now_s)
+        self._k_q[:] = q
+        return self._run_kernel(None, qd, d, human)
+
+    def _scale_reference(self, q: np.ndarray, qd_rad_s, qd_path_rad_s, human, now_s: float) -> ScalingResult:
+        """The checks of :meth:`scale` in the reference's order (an error or a stop, here)."""
+        if not math.isfinite(q.sum()):
+            return self._error(f"non-finite or malformed joint position (shape {q.shape})")
+        caps = self._kin.capsule_state(q)
+        self._fresh_caps = caps
+        try:
+            return self.scale_capsules(caps, qd_rad_s, qd_path_rad_s, human, now_s)
+        finally:
+            self._fresh_caps = None
+
+    def _run_kernel(self, caps: CapsuleState | None, qd: np.ndarray, d: np.ndarray, human: HumanState):
+        """One compiled evaluation (at ``self._k_q`` with the built-in FK, or of ``caps``) → the result."""
+        k = self._kernels
+        _, table, has_v = self._human_table(human)
+        self._k_qd[:] = qd
+        self._k_d[:] = d
+        out = self._k_out
+        if caps is None:
+            k.evaluate(True, self._k_x, self._k_model, self._k_no_caps, table, has_v, self._latched, out)
+        else:
+            a, b, radius, jv, jw = (np.asarray(x, dtype=float) for x in (caps.a_m, caps.b_m, caps.radius_m, caps.jv,
+                                                                         caps.jw))
+            n_r = a.shape[0] if a.ndim == 2 else -1
+            if (a.shape != (n_r, 3) or b.shape != a.shape or radius.shape != (n_r,) or jv.shape != (n_r, 3, 6)
+                    or jw.shape != jv.shape):  # the kernel does not check bounds: never pass it a bad shape
+                return self._error(f"malformed capsule state: a {a.shape}, b {b.shape}, radius {radius.shape}, "
+                                   f"jv {jv.shape}, jw {jw.shape}")
+            inv = self._inv_len_sq if n_r == self._inv_len_sq.shape[0] else np.full(n_r, -1.0)
+            k.evaluate(False, self._k_x, self._k_model, k.caps_table(a, b, radius, inv, jv, jw), table, has_v,
+                       self._latched, out)
+        alpha, min_sep, v_approach, v_lim, kind, reason_code, feasible, overridden, latched, pair = out.tolist()
+        kind, pair, reason_code = int(kind), int(pair), int(reason_code)
+        if kind == _KIND_SOLVER_ERROR:
+            return self._error(_KERNEL_ERRORS[reason_code])
+        self._latched = latched == 1.0
+        limited_by = LIMITED_BY[kind]
+        if reason_code == 0:
+            reason = _REASONS[limited_by]
+        elif reason_code == 6:
+            reason = self._k_latched_reason
+        else:
+            reason = _KERNEL_REASONS[reason_code]
+        robot_part = human_part = ""
+        if pair >= 0:
+            r, h = divmod(pair, table.shape[0])
+            names = self._robot_names
+            robot_part = names[r] if r < len(names) else self._robot_part(r)
+            human_part = human.part_name(h)
+        return _scaling_result(alpha, limited_by, feasible == 1.0, overridden == 1.0, self._latched, min_sep,
+                               v_approach, v_lim, robot_part, human_part, reason)
 
     # ---------------------------------------------------------------------------------- rows
     def _side(self, human: HumanState, radius_robot: np.ndarray) -> tuple:
@@ -401,11 +544,41 @@ class SafetyScaler:
         sep = pairs.sep
         return _scaling_result(alpha, kind, feasible, overridden, self._latched, float(sep.flat[sep.argmin()]),
                                alpha * float(pairs.approach.flat[pair]), float(v_lim.flat[pair]),
-                               self._robot_names[r], pairs.human.part_name(h), reason)
+                               self._robot_part(r), pairs.human.part_name(h), reason)
+
+    def _robot_part(self, index: int) -> str:
+        """Name of robot capsule ``index``; a capsule state that stacks copies of the model's capsules (a
+        batch along the path, as the predictor passes to :meth:`scale_capsules`) names the copy's capsule."""
+        names = self._robot_names
+        if index < len(names):
+            return names[index]
+        model_names = self.model.capsule_names
+        return model_names[index % len(model_names)] if model_names else f"capsule{index}"
 
     def _error(self, reason: str) -> ScalingResult:
         return ScalingResult(0.0, "solver_error", False, True, self._latched, math.nan, 0.0, INSIDE, "", "",
                              f"solver error: {reason}")
+
+
+def _c_array(x) -> np.ndarray:
+    """``x`` as a writable, C-contiguous float64 array (a copy only where needed: one compiled signature)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous and x.flags.writeable:
+        return x
+    return np.array(x, dtype=np.float64, order="C")
+
+
+def _serial_rz_chain(model: RobotModel) -> tuple[np.ndarray, np.ndarray] | None:
+    """The joint placements (rotations (6, 3, 3), translations (6, 3)) if the model is the serial chain of six
+    z-rotations that ``build_ur10e`` builds (joint i child of i − 1, q_i its coordinate), else ``None``."""
+    pm = model.pin_model
+    if pm.njoints != 7 or pm.nq != 6 or pm.nv != 6:
+        return None
+    for i in range(1, 7):
+        if pm.parents[i] != i - 1 or pm.joints[i].shortname() != "JointModelRZ" or pm.joints[i].idx_q != i - 1:
+            return None
+    rot = np.array([pm.jointPlacements[i].rotation for i in range(1, 7)], dtype=float)
+    pos = np.array([pm.jointPlacements[i].translation for i in range(1, 7)], dtype=float)
+    return rot, pos
 
 
 def _finite_caps(caps: CapsuleState) -> bool:
@@ -421,6 +594,21 @@ _REASONS = {
 }
 
 
+_KIND_SOLVER_ERROR = LIMITED_BY.index("solver_error")
+_KERNEL_ERRORS = {  # error codes of cellctl.safety.kernels
+    7: "NaN in the pair geometry",
+    8: "non-finite or malformed joint position (shape (6,))",
+    9: "non-finite joint velocity",
+}
+_KERNEL_REASONS = {  # reason codes of cellctl.safety.kernels (0: _REASONS[kind], 6: the latch, formatted)
+    1: "infeasible: acceleration rows dropped, SSM wins",
+    2: "infeasible: acceleration rows dropped, SSM wins (SSM rows conflict)",
+    3: "protective stop: contact",
+    4: "protective stop: inside",
+    5: "protective stop: negative bound",
+}
+
+
 def _row_kind(row: int, n_ssm: int) -> str:
     if row < 0:
         return "none"
@@ -429,4 +617,4 @@ def _row_kind(row: int, n_ssm: int) -> str:
     return "velocity" if row < n_ssm + 12 else "acceleration"
 
 
-__all__ = ["LIMITED_BY", "ZERO_ROW_TOL", "PairRows", "SafetyScaler", "ScalingResult"]
+__all__ = ["ENGINES", "LIMITED_BY", "ZERO_ROW_TOL", "PairRows", "SafetyScaler", "ScalingResult"]

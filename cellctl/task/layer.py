@@ -36,7 +36,8 @@ Relaxing commands only *release holds*; the loop's own re-check of separation (D
 decides when the robot actually speeds up. The robot asks (only with ``task.dialogue``) when the
 predictor warns, when a part is missing, when it holds a part without a target area for
 ``task.handover_timeout_s``, and when safety has held a motion for ``task.blocked_prompt_s``;
-it answers "what are you doing?" through :meth:`TaskLayer.describe`.
+its announcements ("I found another way around you") are off without ``task.dialogue`` too. It
+answers "what are you doing?" through :meth:`TaskLayer.describe` (the voice API's status reply).
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ class Phase(StrEnum):
     DONE = "done"
 
 
+LIMIT_MARGIN_RAD = 0.1  # a base angle this close to its limit is avoided (the stop would cross it)
 MOTION_PHASES = frozenset({Phase.TO_BIN, Phase.CARRY, Phase.RETREAT, Phase.HOME})
 
 
@@ -150,6 +152,7 @@ class TaskLayer:
         self.scenario = Scenario.from_config(config)
         self.poses = poses or compute_poses(model, config)
         self.replanner = replanner or Replanner(model, ReplanSettings.from_config(config))
+        self._limits = model.limits
         self.parts = parts if parts is not None else BinInventory.full(self.scenario)
         self.dialogue = self.task.dialogue if dialogue is None else bool(dialogue)
         self._send_loop = send
@@ -418,8 +421,8 @@ class TaskLayer:
             self._cancel(f"trajectory:{old.trajectory_id}")
             self._cancel(f"task:blocked:{old.trajectory_id}")
         held = self.hold is not None and self.hold != Hold.BLOCKED
-        self.motion = Motion(name, np.asarray(view.q_rad, dtype=float).copy(), [np.asarray(t, float) for t in targets],
-                             tid, view.now_s, pending=held)
+        start = np.asarray(view.q_rad, dtype=float).copy()
+        self.motion = Motion(name, start, self._short_way(start, targets), tid, view.now_s, pending=held)
         self._slow_since_s = None
         if held:
             if old is not None and not old.pending and view.loop_state in ("moving", "paused"):
@@ -428,6 +431,21 @@ class TaskLayer:
             return
         self._send("path", waypoints=self.motion.targets, trajectory_id=tid, detail=name)
         self._note("motion", f"{name} sent", trajectory_id=tid)
+
+    def _short_way(self, start: np.ndarray, targets: list[np.ndarray]) -> list[np.ndarray]:
+        """Each target's base angle as the 2π-equivalent nearest the previous one (inside the limits):
+        the base turns the short way (poses are computed once, the robot may come from anywhere)."""
+        lo, hi = float(self._limits.q_min_rad[0]), float(self._limits.q_max_rad[0])
+        out, prev = [], float(start[0])
+        for target in targets:
+            t = np.asarray(target, dtype=float).copy()
+            options = [t[0] + k * 2.0 * math.pi for k in (-2, -1, 0, 1, 2)]
+            inside = [x for x in options if lo + LIMIT_MARGIN_RAD <= x <= hi - LIMIT_MARGIN_RAD]
+            options = inside or [x for x in options if lo <= x <= hi] or [t[0]]
+            t[0] = min(options, key=lambda x: abs(x - prev))
+            out.append(t)
+            prev = float(t[0])
+        return out
 
     def _resend_rest(self, view: RobotView, targets: list[np.ndarray] | None = None) -> None:
         """Plan the rest of the current motion again from where the robot is (after a stop)."""
@@ -594,6 +612,10 @@ class TaskLayer:
             self._emit(talk.cancel(correlation_id), "cancel", correlation_id)
 
     def _say(self, text: str) -> None:
+        """An announcement (no answer expected); like the questions, only with ``task.dialogue``."""
+        if not self.dialogue:
+            self._note("say", f"(not said: no dialogue) {text}")
+            return
         self._emit(talk.say(text), "say", text)
 
     def _emit(self, event: Any, kind: str, text: str) -> None:

@@ -109,11 +109,12 @@ def runs():
 
 
 SIM_ARGS = ("run", "--backend", "sim", "--cycle", "--port", "0", "--status-interval", "0.2")
+LEAN = ("--no-predictor", "--no-fusion")  # tests of the loop/web supervision: fewer processes to start
 
 
 def test_run_sim_smoke_status_api_and_trace(runs, tmp_path):
     trace = tmp_path / "run.npz"
-    run = runs(*SIM_ARGS, "--duration", "3", "--trace", str(trace))
+    run = runs(*SIM_ARGS, *LEAN, "--duration", "3", "--trace", str(trace))
     url = run.web_url()
     headers = {"Authorization": f"Bearer {TOKEN}"}
     assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
@@ -143,7 +144,7 @@ def test_ctrl_c_stops_the_robot_and_exits_0(runs):
 
 
 def test_sigterm_stops_the_robot_and_exits_0(runs):
-    run = runs(*SIM_ARGS)
+    run = runs(*SIM_ARGS, *LEAN)
     run.wait_for(r"\]\s+moving\s")
     run.proc.send_signal(signal.SIGTERM)
     assert run.wait() == 0, run.output
@@ -151,7 +152,7 @@ def test_sigterm_stops_the_robot_and_exits_0(runs):
 
 
 def test_killed_web_process_stops_the_robot_and_ends_the_run(runs):
-    run = runs(*SIM_ARGS)
+    run = runs(*SIM_ARGS, *LEAN)
     _loop_pid, web_pid = run.pids()
     run.wait_for(r"\]\s+moving\s")
     os.kill(web_pid, signal.SIGKILL)
@@ -160,6 +161,75 @@ def test_killed_web_process_stops_the_robot_and_ends_the_run(runs):
     assert re.search(r"FAULT: the web process died \(exit code -9, killed by SIGKILL\)", out), out
     assert out.index("FAULT: the web process died") < out.index("robot stopped") < out.index("cell shut down")
     assert "cell shut down because the web process died" in out
+
+
+def _blocking_operator():
+    """A person at the front of the table reaching into the robot's sweep, and staying there."""
+    from dataclasses import replace
+
+    from sim_backend.operator import TABLE_FRONT_X_M, Body, Keyframe, Pose, ScriptedOperator, reach
+
+    body = Body()
+    reaching = reach(replace(Pose(TABLE_FRONT_X_M, 0.0, yaw_rad=math.pi), lean_m=0.15), "right", (0.8, 0.0, 0.05), body)
+    return ScriptedOperator([Keyframe(0.0, reaching)], body)
+
+
+def _proc_maps(pid: int) -> str:
+    return Path(f"/proc/{pid}/maps").read_text()
+
+
+def test_run_with_predictor_and_fusion_warning_fused_command_and_a_dead_predictor(runs):
+    """The whole process layout: a blocking operator is warned about (output, /v1/status, a robot prompt); a
+    spoken command becomes a fused command (/v1/fused) that pauses the loop; torch only in the perception
+    process; a killed predictor stops the robot first and ends the run with status 1."""
+    from sim_backend.operator import OperatorPublisher
+
+    run = runs("run", "--backend", "sim", "--cycle", "--human", "udp", "--feed-port", "0", "--port", "0",
+               "--status-interval", "0.5")  # fmt: skip
+    host, port = run.wait_for(r"human data from the UDP feed on ([\d.]+):(\d+)").groups()
+    stop_publishing = threading.Event()
+    publisher = OperatorPublisher(_blocking_operator(), (host, int(port)), rate_hz=50.0)
+    threading.Thread(target=publisher.run, kwargs={"should_stop": stop_publishing.is_set}, daemon=True).start()
+    try:
+        loop_pid, _web_pid = run.pids()
+        predictor_pid = int(run.wait_for(r"predictor running \(pid (\d+)\)").group(1))
+        perception_pid = int(run.wait_for(r"perception process ready \(pid (\d+)\)").group(1))
+        url = run.web_url()
+        headers = {"Authorization": f"Bearer {TOKEN}"}
+        assert "libtorch" in _proc_maps(perception_pid) and "libtorch" not in _proc_maps(loop_pid)
+
+        run.wait_for(r"PREDICTOR WARNING \(trajectory \d+\): .+")
+        deadline = time.monotonic() + 30.0
+        while (warning := httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()["cell"]["predictor"]
+               ["last_warning"]) is None:  # fmt: skip
+            assert time.monotonic() < deadline, "the warning never reached /v1/status"
+            time.sleep(0.2)
+        assert warning["seconds_lost"] > 0 and warning["text"] and warning["robot_part"]
+        prompts = httpx.get(f"{url}/v1/prompts", headers=headers, timeout=10).json()["prompts"]
+        assert any(p["source"] == "predictor" and p["trajectory_id"] == warning["trajectory_id"] for p in prompts)
+
+        said = httpx.post(f"{url}/v1/commands", headers=headers, json={"text": "wait for my command"}, timeout=10)
+        assert said.status_code == 200, said.text
+        run.wait_for(r"FUSED: WAIT_FOR_COMMAND .*voice WAIT_FOR_COMMAND.* → loop pause", timeout_s=30.0)
+        fused = httpx.get(f"{url}/v1/fused", headers=headers, timeout=10).json()["fused"]
+        assert [f["command"] for f in fused] == ["WAIT_FOR_COMMAND"]
+        status = httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()["cell"]
+        assert status["fusion"]["last_fused"]["command"] == "WAIT_FOR_COMMAND"
+        assert status["cell"]["processes"] == {"predictor": True, "fusion": True, "gestures": None}
+        deadline = time.monotonic() + 10.0
+        while status["loop"]["state"] != "paused":  # the fused command's pause, through the loop's mailbox
+            assert time.monotonic() < deadline, f"the loop did not pause: {status['loop']}"
+            time.sleep(0.1)
+            status = httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()["cell"]
+
+        os.kill(predictor_pid, signal.SIGKILL)
+        assert run.wait() == 1, run.output
+    finally:
+        stop_publishing.set()
+    out = run.output
+    assert "FAULT: the predictor process died (exit code -9, killed by SIGKILL)" in out
+    assert out.index("FAULT: the predictor process died") < out.index("robot stopped") < out.index("cell shut down")
+    assert re.search(r"predictor: \d+ warning\(s\)", out), out
 
 
 def test_port_taken_fails_before_the_robot_starts(runs):
@@ -191,7 +261,7 @@ def test_killed_loop_process_the_watchdog_stops_the_simulated_arm(runs, tmp_path
             f"script_port = {ports.secondary}\n"
         )
         run = runs("run", "--backend", "ur", "--config", str(config), "--human", "sim", "--cycle", "--port", "0",
-                   "--status-interval", "0.2")  # fmt: skip
+                   "--status-interval", "0.2", *LEAN)  # fmt: skip
         loop_pid, _web = run.pids()
         run.wait_for(r"\]\s+moving\s")
         deadline = time.monotonic() + 30.0

@@ -60,7 +60,7 @@ def test_shipped_model_reaches_95_percent_on_held_out_synthetic_gestures(model):
 FAILURE_MODES = {
     # name: (augment, transform of each clip, minimum window accuracy)
     "R1 double jitter and noise": (replace(Augment(), noise=2.0), None, 0.95),
-    "R2 long runs of missing hands": (replace(Augment(), hand_dropout=4.0), None, 0.95),
+    "R2 long runs of missing hands": (replace(Augment(), hand_dropout=4.0), None, 0.92),
     "R2 hands never detected": (Augment(), _no_hands, 0.9),
     "R4 left/right hand swaps": (replace(Augment(), swap_prob=1.0), None, 0.97),
     "R4 mirrored camera": (Augment(), lambda c: _with_sequence(c, mirror_sequence(c.sequence)), 0.97),

@@ -29,8 +29,10 @@ def cell():
     return config, model, path
 
 
-def _forecast(config, model, path, human, **kwargs):
+def _forecast(config, model, path, human, certify=None, **kwargs):
     fc = Forecaster(model, config)
+    if certify is not None:
+        fc.certify = certify
     hf = forecast_human(human, HumanModelParams.from_config(config))
     return fc.run(fc.table(path), kwargs.pop("s0", 0.0), kwargs.pop("qd0", np.zeros(6)), hf, **kwargs)
 
@@ -38,8 +40,8 @@ def _forecast(config, model, path, human, **kwargs):
 @pytest.mark.parametrize(("x", "y"), [(2.9, 2.5), (1.5, 0.6), (1.9, 0.0)])
 def test_the_exact_skips_give_the_straightforward_forecast(cell, x, y):
     config, model, path = cell
-    fast = _forecast(config, model, path, _person(x, y), run_to_end=True, crawl=False)
-    slow = _forecast(config, model, path, _person(x, y), run_to_end=True, crawl=False, cutoff=False)
+    fast = _forecast(config, model, path, _person(x, y), run_to_end=True, coarse=False)
+    slow = _forecast(config, model, path, _person(x, y), run_to_end=True, coarse=False, cutoff=False)
     assert slow.steps_skipped == 0 and slow.steps_free == 0
     assert fast.status == slow.status == "completed"
     assert abs(fast.t_virt_s - slow.t_virt_s) <= 1.5e-3  # within one 2 ms step
@@ -47,6 +49,30 @@ def test_the_exact_skips_give_the_straightforward_forecast(cell, x, y):
     assert fast.steps_evaluated < slow.steps_evaluated  # and it did skip
     if x > 2.5:
         assert fast.steps_evaluated <= 2 and fast.t_virt_s == pytest.approx(path.duration_s, abs=2e-3)
+
+
+@pytest.mark.parametrize("certify", [True, False])
+def test_batch_certificates_give_the_straightforward_forecast(cell, certify):
+    config, model, path = cell
+    person = _person(1.5, 0.0)
+    fast = _forecast(config, model, path, person, certify=certify, run_to_end=True, coarse=False, record=True)
+    slow = _forecast(config, model, path, person, run_to_end=True, coarse=False, cutoff=False)
+    assert (fast.certificates > 0) == certify and (fast.steps_certified > 0) == certify
+    assert fast.status == slow.status and abs(fast.t_virt_s - slow.t_virt_s) <= 1.5e-3
+    assert fast.fired_at_s == pytest.approx(slow.fired_at_s, abs=2.5e-3)
+    assert fast.min_alpha == pytest.approx(slow.min_alpha, abs=1e-9)
+
+
+def test_the_exact_skips_hold_for_a_walking_person_too(cell):
+    _config, model, path = cell
+    config = parse_config({"predictor": {"human_model": "constant_velocity", "cv_horizon_s": 1.2}})
+    walker = _person(2.5, 0.6, v=(-0.9, 0.0, 0.0))
+    fast = _forecast(config, model, path, walker, run_to_end=True, coarse=False)
+    slow = _forecast(config, model, path, walker, run_to_end=True, coarse=False, cutoff=False)
+    assert fast.status == slow.status == "completed" and fast.human_model == "constant_velocity"
+    assert abs(fast.t_virt_s - slow.t_virt_s) <= 1.5e-3 and fast.min_alpha == pytest.approx(slow.min_alpha, abs=1e-9)
+    assert slow.t_virt_s > 1.2 * path.duration_s  # the walker does slow the robot
+    assert fast.scaler_calls < 0.8 * slow.scaler_calls
 
 
 def test_a_person_beside_the_path_slows_but_gives_no_warning(cell):
@@ -99,15 +125,15 @@ def test_insensitive_to_the_virtual_step_between_2_and_20_ms(cell):
         assert r.t_virt_s == pytest.approx(base, rel=0.03), step
 
 
-def test_crawl_steps_keep_the_verdict_and_the_timing(cell):
+def test_coarse_steps_keep_the_verdict_and_the_timing(cell):
     _config, model, path = cell
     config = parse_config({"predictor": {"horizon_s": 8.0}})
     blocked = HumanState.capsules({"torso": ([1.18, 0.35, 0.1], [1.18, 0.35, 0.62], 0.2),
                                    "forearm": ([1.02, 0.22, 0.35], [0.80, 0.35, 0.15], 0.07)}, 0.0)
-    fine = _forecast(config, model, path, blocked, crawl=False, record=True)
+    fine = _forecast(config, model, path, blocked, coarse=False, record=True)
     coarse = _forecast(config, model, path, blocked, record=True)
     assert fine.status == coarse.status == "warn"
-    assert any(p.kind == "crawl" for p in coarse.timeline)
+    assert any(p.kind == "coarse" for p in coarse.timeline)
     assert coarse.fired_at_s == pytest.approx(fine.fired_at_s, rel=0.05)
     assert coarse.slowdown.t_virt_s == pytest.approx(fine.slowdown.t_virt_s, abs=2.5e-3)
     assert coarse.scaler_calls < 0.5 * fine.scaler_calls

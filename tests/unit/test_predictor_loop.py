@@ -25,8 +25,8 @@ FAR_2 = (-0.2, -1.2, 1.9, -2.2708, -1.5708, 0.0)
 
 
 def _standing(x, y, velocity=(0.0, 0.0, 0.0), move_s=0.0, reach=None):
-    names, a, b, r = ["torso", "head"], [[x, y, 0.1], [x - 0.02, y, 0.73]], [[x - 0.07, y, 0.62], [x - 0.02, y, 0.82]], \
-        [0.2, 0.12]
+    names, r = ["torso", "head"], [0.2, 0.12]
+    a, b = [[x, y, 0.1], [x - 0.02, y, 0.73]], [[x - 0.07, y, 0.62], [x - 0.02, y, 0.82]]
     if reach is not None:  # a forearm from in front of the chest to the hand
         names.append("right_forearm")
         a.append([x - 0.18, y - 0.15, 0.35])
@@ -47,7 +47,7 @@ def _forecast_from_start(config, cell: VirtualCell, waypoints, person):
 def test_the_forecast_duration_matches_the_loop_within_2_percent(case):
     if case == "stationary":
         person = _standing(1.5, 0.6)
-        config = parse_config({"predictor": {"min_loss_s": 100.0}})
+        config = parse_config({"predictor": {"min_loss_s": 100.0, "human_model": "stationary"}})
     else:  # walks in at 0.9 m/s for 1.2 s, then stands: exactly what the model with a 1.2 s horizon predicts
         person = _standing(2.5, 0.6, velocity=(-0.9, 0.0, 0.0), move_s=1.2)
         config = parse_config({"predictor": {"min_loss_s": 100.0, "human_model": "constant_velocity",

@@ -56,11 +56,16 @@ def test_constant_velocity_without_a_velocity_is_stationary_and_an_estimate_can_
     still = HumanState.capsules({"torso": ([1.5, 0.0, 0.1], [1.5, 0.0, 0.6], 0.2)}, 0.0)
     params = HumanModelParams("constant_velocity")
     assert not forecast_human(still, params).moving
+    assert not forecast_human(still, params, velocity_m_s=np.array([[0.03, 0.0, 0.0]])).moving  # noise: standing
     est = VelocityEstimator()
-    assert est.update(still) is None
-    moved = HumanState.capsules({"torso": ([1.4, 0.0, 0.1], [1.4, 0.0, 0.6], 0.2)}, 0.1)
-    v = est.update(moved)
-    assert v[0] == pytest.approx([-1.0, 0.0, 0.0])
+    rng = np.random.default_rng(1)
+    for k in range(21):  # walking at -1 m/s, sampled at 20 Hz with 2 cm noise
+        x = 1.5 - 0.05 * k + rng.normal(0.0, 0.02)
+        moved = HumanState.capsules({"torso": ([x, 0.0, 0.1], [x, 0.0, 0.6], 0.2)}, 0.05 * k)
+        v = est.update(moved)
+        assert (v is None) == (k == 0)
+    assert v[0] == pytest.approx([-1.0, 0.0, 0.0], abs=0.25)
+    assert est.update(HumanState.capsules({"head": ([1.0, 0.0, 0.7], [1.0, 0.0, 0.8], 0.1)}, 1.1)) is None  # restart
     hf = forecast_human(moved, params, velocity_m_s=v)
     assert hf.moving and hf.at(0.5)[0].a_m[0, 0] < 1.4
     with pytest.raises(ValueError, match="shape"):
