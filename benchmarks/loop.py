@@ -5,7 +5,8 @@
 
 The cell is the demo's (``cellctl demo``): a simulated UR10e in its own process on ephemeral
 loopback ports, the control loop over RTDE following the demo path back and forth, the web API,
-and the scripted operator over the UDP human feed. Two phases are measured from the loop's own
+the predictor and the perception (fusion) process (``--no-predictor`` / ``--no-fusion`` leave them
+out, for a comparison), and the scripted operator over the UDP human feed. Two phases are measured from the loop's own
 telemetry (period = time between state arrivals, compute = state arrival to command sent):
 
 (a) idle: nothing else to do;
@@ -128,11 +129,11 @@ def run_cell_phases(args: argparse.Namespace, config: CellConfig) -> dict[str, A
     from cellctl.demo import ChildProcess, _publisher_main, _simulator_main
     from cellctl.run import DEFAULT_CYCLE_RAD, SWEEP_A_RAD, Cell, RunOptions, run_cell
 
-    results: dict[str, Any] = {}
+    results: dict[str, Any] = {"loadavg": " ".join(f"{v:.1f}" for v in os.getloadavg())}
     options = RunOptions(
         config=config, backend="ur", human_source="udp", human_options={"port": 0, "bind_host": "127.0.0.1"},
         web_port=0, cycle_rad=DEFAULT_CYCLE_RAD, status_interval_s=0.0, web_tokens={TOKEN: {"viewer"}},
-        program="benchmarks/loop.py",
+        program="benchmarks/loop.py", predictor=not args.no_predictor, fusion=not args.no_fusion,
     )  # fmt: skip
     sim = ChildProcess("simulator", _simulator_main, (config, SWEEP_A_RAD))
 
@@ -265,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="SCHED_FIFO priority of the simulator process, below the loop's (0: normal)")  # fmt: skip
     parser.add_argument("--virtual", type=float, default=60.0, help="virtual seconds for the in-process speed")
     parser.add_argument("--skip-cell", action="store_true", help="only the in-process speed")
+    parser.add_argument("--no-predictor", action="store_true", help="run the cell without the predictor process")
+    parser.add_argument("--no-fusion", action="store_true", help="run the cell without the perception process")
     parser.add_argument("--verbose", action="store_true", help="show the cell's own output")
     args = parser.parse_args(argv)
     config = load_config(args.config)
@@ -280,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"loop against `cellctl sim` over loopback RTDE, 500 Hz; loop real-time: {res.get('realtime')}; "
               f"simulator: {res.get('sim_priority', 'normal')}")  # fmt: skip
+        print(f"other processes: web API, predictor {'off' if args.no_predictor else 'on'}, perception (fusion) "
+              f"{'off' if args.no_fusion else 'on'}, operator publisher; load average before: {res.get('loadavg')}")
         print("phase      ticks  per p50  per p99 p99.9 us  per max  cmp p50  cmp p99 overruns  missed moving")
         print("                       (µs)     (µs)              (µs)     (µs)     (µs)")
         print(_row("idle", res.get("idle", {})))

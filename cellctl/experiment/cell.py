@@ -88,19 +88,21 @@ class Metrics:
         if m is None or task.phase not in (Phase.TO_BIN, Phase.CARRY, Phase.RETREAT, Phase.HOME):
             return
         if not (m.started or m.pending):
-            return  # sent, not yet taken by the loop (the next tick)
+            return  # sent, not yet taken by the loop (its next tick)
+        if loop_state == LoopState.IDLE and not m.pending:
+            return  # just ended: the task layer hears of it at its next step
         self.moving_s += dt
-        self.alpha_sum_s += alpha * dt if loop_state == LoopState.MOVING else 0.0
+        if loop_state == LoopState.MOVING:
+            self.alpha_sum_s += alpha * dt
         if protective:
             self.protective_stop_s += dt
-        if loop_state == LoopState.MOVING and not m.pending and task.hold is None:
-            if alpha < self.alpha_down:
-                self.downtime_s += dt
-                self.downtime_safety_s += dt
-        elif loop_state != LoopState.MOVING or task.hold is not None or m.pending:
-            if loop_state != LoopState.MOVING or alpha < self.alpha_down:
-                self.downtime_s += dt
-                self.downtime_held_s += dt
+        held = m.pending or (task.hold is not None and task.hold != Hold.BLOCKED) or loop_state != LoopState.MOVING
+        if held:
+            self.downtime_s += dt
+            self.downtime_held_s += dt
+        elif alpha < self.alpha_down:
+            self.downtime_s += dt
+            self.downtime_safety_s += dt
 
 
 class _Sink:

@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import multiprocessing
+import os
 import sys
 import threading
 import time
@@ -32,12 +33,13 @@ from cellctl.messages import LoopCommand
 
 log = logging.getLogger("cellctl.experiment")
 HUMAN_RATE_HZ = 50.0
+NICE = 10
 
 
 def _simulator(config: CellConfig, q0_rad: tuple[float, ...], conn, stop) -> None:
     from sim_backend.server import SimServer
 
-    logging.basicConfig(level=logging.WARNING)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s sim[%(process)d] %(levelname)s %(message)s")
     server = SimServer.from_config(config, rtde_port=0, dashboard_port=0, script_ports=(0, 0, 0),
                                    q0_rad=np.array(q0_rad))  # fmt: skip
     ports = server.start()
@@ -152,6 +154,10 @@ class RealtimeCell(VirtualCell):
             options = {"host": self._host}
         self.proc = LoopProcess(cfg, "ur", options, human_source="channel", predictor=self.mode == "proposed")
         self.proc.start()
+        try:  # this process (participant, dialogue, gestures, predictor) yields the CPU to the loop's
+            os.nice(NICE)
+        except OSError:
+            pass
         self.period_s = float(cfg.ssm.t_ctrl_s)
         return time.monotonic()
 
@@ -221,6 +227,9 @@ class RealtimeCell(VirtualCell):
                     break
                 if not self.proc.is_alive():
                     error = f"the loop process exited (code {self.proc.exitcode})"
+                    break
+                if loop.loop_state == LoopState.FAULT:
+                    error = f"robot fault ({task.describe()}); see the loop's log above"
                     break
         except KeyboardInterrupt:
             error = "interrupted"

@@ -126,8 +126,13 @@ class GestureModel:
         return cls(GestureNet(spec), spec)
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> GestureModel:
-        """Load ``path`` (a ``.pt`` with its ``.json`` beside it); ``None`` or ``""`` loads the shipped model."""
+    def load(cls, path: str | Path | None = None, threads: int | None = None) -> GestureModel:
+        """Load ``path`` (a ``.pt`` with its ``.json`` beside it); ``None`` or ``""`` loads the shipped model.
+
+        ``threads`` sets torch's (process-wide) thread count: batch-1 inference is fastest on one.
+        """
+        if threads is not None:
+            torch.set_num_threads(max(1, int(threads)))
         weights = SHIPPED_MODEL if path in (None, "") else Path(path)
         if weights.is_dir():
             weights = weights / "gesture_lstm.pt"

@@ -10,7 +10,8 @@ next occurrence is a new event. Gestures made while the shoulder centre is outsi
 are ignored (R12). A POINT_AT event carries the filtered point-at area and its angular uncertainty;
 the point-at filter runs only while the classifier's top class is POINT_AT (or a point-at is active),
 over the last ``gestures.pointing_filter_frames`` frames, and keeps its area through a brief loss of
-the arm.
+the arm. A POINT_AT counts only while the filtered ray meets the table plane (an arm held level, up,
+or not seen is not pointing at the table).
 
 The process that runs this owns torch; the control loop never imports this module.
 """
@@ -58,6 +59,7 @@ class RecognizerStats:
     events: int = 0
     restarts: int = 0
     outside_zone: int = 0
+    point_without_ray: int = 0
     per_class_windows: dict[str, int] = field(default_factory=dict)
 
 
@@ -83,7 +85,8 @@ class GestureRecognizer:
 
     @classmethod
     def from_config(cls, config: CellConfig, model: GestureModel | None = None) -> GestureRecognizer:
-        model = model if model is not None else GestureModel.load(config.gestures.model_path or None)
+        if model is None:
+            model = GestureModel.load(config.gestures.model_path or None, threads=config.gestures.threads)
         return cls(model, SensorGeometry.from_config(config), RecognizerSettings.from_config(config),
                    PointAtSettings.from_config(config))
 
@@ -155,6 +158,10 @@ class GestureRecognizer:
             candidate = GestureId.NO_GESTURE
         self.stats.per_class_windows[candidate.name] = self.stats.per_class_windows.get(candidate.name, 0) + 1
         self._update_pointing(top == GestureId.POINT_AT or self._active == GestureId.POINT_AT)
+        if candidate == GestureId.POINT_AT and self._filter is not None and self._filter.result.hit_in_base_m is None:
+            # No arm whose ray meets the table: whatever the classifier says, nobody points at the table.
+            self.stats.point_without_ray += 1
+            candidate = GestureId.NO_GESTURE
         return self._vote(candidate, conf, frame.stamp_s)
 
     def _update_pointing(self, pointing: bool) -> None:

@@ -206,17 +206,22 @@ class Kinematics:
         self._b_local = np.stack([c.b_local_m for c in caps])
         self._radius = np.array([c.radius_m for c in caps])
         self._radius.flags.writeable = False
-        # End points a then b, homogeneous, as (2n, 4, 1) columns for one batched product.
+        # End points a then b, homogeneous, as the columns of one (4, 2n) matrix: one product with all seven
+        # stacked (3, 4) poses gives every end point in every body's frame; a fixed gather picks the right ones.
         ends = np.concatenate((self._a_local, self._b_local))
-        self._ends_local_h = np.concatenate((ends, np.ones((len(ends), 1))), axis=1)[:, :, None]
-        self._end_bodies = np.array(self._bodies * 2)
+        self._ends_local_h = np.ascontiguousarray(np.concatenate((ends, np.ones((len(ends), 1))), axis=1).T)
+        end_bodies = np.array(self._bodies * 2)
+        n_ends = len(end_bodies)
+        # element (3·body + axis, end) of the (21, 2n) product, flattened, for end-major (2n, 3) output
+        self._end_gather = ((3 * end_bodies[:, None] + np.arange(3)[None, :]) * n_ends
+                            + np.arange(n_ends)[:, None]).ravel()
         self._poses = np.zeros((7, 4, 4))  # joint placements; [0] is the fixed base
         self._poses[0] = np.eye(4)
         # Pinocchio hands out references into its Data: fetch them once (indexing costs more than
         # the read). They stay valid and current for the life of self._data.
         self._joint_poses = [self._data.oMi[i] for i in range(1, 7)]
         self._world_jac = self._data.J
-        # Joint j moves a capsule on body b iff j <= b: mask the Jacobian columns.
+        # Joint j moves a capsule on body b iff j <= b: mask the Jacobian columns (both halves in one product).
         self._mask = (np.arange(1, 7)[None, :] <= np.array(self._bodies)[:, None])[:, None, :].astype(float)
 
     # -- single configuration ----------------------------------------------------------
@@ -246,16 +251,11 @@ class Kinematics:
         pin.computeJointJacobians(self._pm, self._data, np.asarray(q, dtype=float))  # runs FK too
         poses = self._poses
         poses[1:] = [pose.homogeneous for pose in self._joint_poses]
-        ends = (poses[self._end_bodies, :3] @ self._ends_local_h).reshape(-1, 3)  # (2n, 3), fresh, contiguous
+        in_all = poses[:, :3].reshape(21, 4) @ self._ends_local_h  # (21, 2n): every end in every body frame
+        ends = in_all.take(self._end_gather).reshape(-1, 3)  # (2n, 3), fresh, contiguous
         n = self._n_caps
-        world_jac = self._world_jac  # spatial Jacobian at the world origin, WORLD frame (live view)
-        return CapsuleState(
-            a_m=ends[:n],
-            b_m=ends[n:],
-            radius_m=self._radius,
-            jv=world_jac[:3] * self._mask,
-            jw=world_jac[3:] * self._mask,
-        )
+        jac = self._world_jac * self._mask  # (n, 6, 6) masked spatial Jacobians at the world origin, WORLD frame
+        return CapsuleState(a_m=ends[:n], b_m=ends[n:], radius_m=self._radius, jv=jac[:, :3], jw=jac[:, 3:])
 
     # -- batches ---------------------------------------------------------------------
     def frames_batch(self, qs: np.ndarray) -> np.ndarray:

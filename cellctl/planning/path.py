@@ -1,26 +1,41 @@
 """A joint path through waypoints, time-parameterized with ruckig (path-velocity decomposition).
 
-Each pair of consecutive waypoints is one rest-to-rest ruckig move with *phase synchronization*,
-so all joints follow scaled copies of one profile and the segment is a straight line in joint
-space. Community ruckig has no intermediate waypoints (safety.md §10), hence rest-to-rest; the
-path stops briefly at every waypoint. The path parameter ``s`` is the nominal time (ṡ_nom = 1), so
-``q'(s)`` is the nominal joint velocity and ``q''(s)`` the nominal acceleration; the safety layer
-scales ``ṡ = α·ṡ_nom``.
+Each pair of consecutive waypoints is one straight rest-to-rest move in joint space. It is timed
+as a *one*-dimensional ruckig problem in the distance ``x`` covered along the line (in radians of
+the joint that moves most, the "lead" joint), under the tightest of the joint limits mapped onto
+that line (``v_x = min_j v_j·L/|Δ_j|``, same for acceleration and jerk, over the joints that move;
+``L = |Δ_lead|``), so ``q(t) = q0 + (x(t)/L)·Δ`` is straight by construction and every joint stays
+within its own limits. This is the time-optimal straight-line move, the same one that ruckig's
+phase synchronization gives when it succeeds; unlike the 6-DoF call it has no synchronization
+edge cases (still joints, a joint whose own profile cannot be scaled).
+
+Ruckig's single-DoF step 1 fails (``RuckigError``, "error in step 1") when the distance sits within
+a few ulp of the boundary ``2·a³/j²`` where the acceleration limit is reached exactly (0.1 rad for
+the UR10e defaults a = 5 rad/s², j = 50 rad/s³ — the "wrist 2 by 0.1 rad" move). The move is then
+re-planned with the jerk limit reduced by a relative 1e-6, 1e-4, 1e-2 in turn: still within the
+limits, a different (and well-conditioned) profile class, a duration longer by < 1e-6 relative.
+
+Community ruckig has no intermediate waypoints (safety.md §10), hence rest-to-rest; the path stops
+briefly at every waypoint. The path parameter ``s`` is the nominal time (ṡ_nom = 1), so ``q'(s)`` is
+the nominal joint velocity and ``q''(s)`` the nominal acceleration; the safety layer scales
+``ṡ = α·ṡ_nom``.
 """
 
 from __future__ import annotations
 
 import bisect
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from cellctl.kinematics import Limits
 
 _IDS = itertools.count(1)
 _SAME_WAYPOINT_RAD = 1e-12
+_JERK_RETRY_FACTORS = (1.0, 1.0 - 1e-6, 1.0 - 1e-4, 1.0 - 1e-2)  # see the module docstring
 
 
 @dataclass(frozen=True)
@@ -35,41 +50,56 @@ class PathPoint:
 
 
 class _Segment:
-    """One straight rest-to-rest move from ``q0`` to ``q1``."""
+    """One straight rest-to-rest move from ``q0`` to ``q1``: a 1-DoF ruckig profile of the distance along it."""
 
     def __init__(self, q0: np.ndarray, q1: np.ndarray, v_max, a_max, j_max) -> None:
         self.q0, self.q1 = q0, q1
         self.delta = q1 - q0
         self.lead = int(np.argmax(np.abs(self.delta)))
-        inp = InputParameter(6)
-        inp.current_position = q0.tolist()
-        inp.target_position = q1.tolist()
-        inp.max_velocity = list(v_max)
-        inp.max_acceleration = list(a_max)
-        inp.max_jerk = list(j_max)
-        inp.synchronization = Synchronization.Phase
-        self.traj = Trajectory(6)
-        result = Ruckig(6).calculate(inp, self.traj)
-        if result not in (Result.Working, Result.Finished):
-            raise ValueError(f"ruckig could not plan {q0.tolist()} -> {q1.tolist()}: {result}")
+        self.length = float(abs(self.delta[self.lead]))  # x runs from 0 to length (radians of the lead joint)
+        self._unit = self.delta / self.length  # dq/dx; |unit| ≤ 1, exactly ±1 at the lead joint
+        moving = self._unit != 0.0
+        scale = 1.0 / np.abs(self._unit[moving])  # limit on x from joint j's limit: limit_j / |Δ_j / L|
+        v_x = float(np.min(np.asarray(v_max, dtype=float)[moving] * scale))
+        a_x = float(np.min(np.asarray(a_max, dtype=float)[moving] * scale))
+        j_x = float(np.min(np.asarray(j_max, dtype=float)[moving] * scale))
+        self.traj = self._plan(v_x, a_x, j_x)
         self.duration = float(self.traj.duration)
-        self._check_straight()
 
-    def _check_straight(self) -> None:
-        for frac in (0.25, 0.5, 0.75):
-            q, _, _ = self.at(frac * self.duration)
-            u = (q[self.lead] - self.q0[self.lead]) / self.delta[self.lead]
-            if np.abs(q - (self.q0 + u * self.delta)).max() > 1e-9:
-                raise ValueError("ruckig did not phase-synchronize a rest-to-rest move (path not straight)")
+    def _plan(self, v_x: float, a_x: float, j_x: float) -> Trajectory:
+        failures = []
+        for factor in _JERK_RETRY_FACTORS:
+            inp = InputParameter(1)
+            inp.current_position = [0.0]
+            inp.target_position = [self.length]
+            inp.max_velocity = [v_x]
+            inp.max_acceleration = [a_x]
+            inp.max_jerk = [j_x * factor]
+            traj = Trajectory(1)
+            try:
+                result = Ruckig(1).calculate(inp, traj)
+            except RuckigError as exc:
+                failures.append(f"{str(exc).strip().splitlines()[0]}")
+                continue
+            if result in (Result.Working, Result.Finished) and math.isfinite(traj.duration):
+                return traj
+            failures.append(str(result))
+        raise ValueError(f"ruckig could not plan {self.q0.tolist()} -> {self.q1.tolist()} (line of "
+                         f"{self.length:.3g} rad, v {v_x:.4g}, a {a_x:.4g}, j {j_x:.4g}): {'; '.join(failures)}")
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        pos, vel, acc = self.traj.at_time(min(max(t, 0.0), self.duration))
-        return np.array(pos), np.array(vel), np.array(acc)
+        if t >= self.duration:
+            return self.q1.copy(), np.zeros(6), np.zeros(6)
+        pos, vel, acc = self.traj.at_time(max(t, 0.0))
+        unit = self._unit
+        return self.q0 + pos[0] * unit, vel[0] * unit, acc[0] * unit
 
     def progress(self, t: float) -> float:
         """Fraction u ∈ [0, 1] of the line covered at local time t."""
-        pos, _, _ = self.traj.at_time(min(max(t, 0.0), self.duration))
-        return (pos[self.lead] - self.q0[self.lead]) / self.delta[self.lead]
+        if t >= self.duration:
+            return 1.0
+        pos, _, _ = self.traj.at_time(max(t, 0.0))
+        return min(max(pos[0] / self.length, 0.0), 1.0)
 
     def time_of(self, u: float) -> float:
         """Local time at which the progress reaches ``u`` (bisection on a monotone profile)."""

@@ -140,6 +140,8 @@ def _static_problem(human: HumanState, rules: HumanRules) -> str | None:
         return f"bad shapes: {len(human.names)} names for {k} parts"
     if not math.isfinite(human.stamp_s):
         return f"non-finite timestamp (stamp {human.stamp_s})"
+    if k and _plainly_valid(a, b, r, v, rules):
+        return None
     finite = np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(r).all()
     if not finite or (v is not None and not np.isfinite(v).all()):
         return "non-finite: NaN or inf in the human data"
@@ -150,3 +152,22 @@ def _static_problem(human: HumanState, rules: HumanRules) -> str | None:
     if k and ((a < lo).any() or (a > hi).any() or (b < lo).any() or (b > hi).any()):
         return "out of workspace: a point lies outside the tracked space"
     return None
+
+
+def _plainly_valid(a: np.ndarray, b: np.ndarray, r: np.ndarray, v: np.ndarray | None, rules: HumanRules) -> bool:
+    """A few numpy calls that prove the data valid (shapes already checked, K > 0); False means "look closer".
+
+    NaN fails every comparison and ±inf fails the box and the radius bound, so ``True`` implies all the
+    detailed checks below pass; ``False`` sends the state through them for the exact reason.
+    """
+    points = np.concatenate((a, b))
+    lo, hi = points.min(axis=0), points.max(axis=0)  # NaN propagates
+    if not (math.isfinite(float(lo.min())) and math.isfinite(float(hi.max()))):  # not even in an infinite box
+        return False
+    box_lo, box_hi = rules.workspace_min_m, rules.workspace_max_m
+    if not (box_lo[0] <= lo[0] and box_lo[1] <= lo[1] and box_lo[2] <= lo[2]
+            and hi[0] <= box_hi[0] and hi[1] <= box_hi[1] and hi[2] <= box_hi[2]):
+        return False
+    if not (0.0 <= float(r.min()) and float(r.max()) < math.inf):
+        return False
+    return v is None or math.isfinite(float(np.abs(v).max()))

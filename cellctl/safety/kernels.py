@@ -71,11 +71,14 @@ def model_vector(jp_rot, jp_pos, params, qd_max, qdd_dt, body, a_local, b_local,
 
 
 def human_table(a_m, b_m, radius_m, velocity_m_s) -> np.ndarray:
-    """The (H, 10) human table from end points, radii and velocities (zeros where ``None``)."""
-    a = np.asarray(a_m, dtype=float).reshape(-1, 3)
-    v = np.zeros_like(a) if velocity_m_s is None else np.asarray(velocity_m_s, dtype=float).reshape(-1, 3)
-    return np.ascontiguousarray(np.column_stack((a, np.asarray(b_m, dtype=float).reshape(-1, 3),
-                                                 np.asarray(radius_m, dtype=float).reshape(-1), v)), dtype=float)
+    """The (H, 10) human table from end points (H, 3), radii (H,) and velocities (H, 3) or ``None`` (zeros)."""
+    n = len(radius_m)
+    table = np.empty((n, N_HUMAN_COLS))
+    table[:, H_A:H_A + 3] = a_m
+    table[:, H_B:H_B + 3] = b_m
+    table[:, H_R] = radius_m
+    table[:, H_V:H_V + 3] = 0.0 if velocity_m_s is None else velocity_m_s
+    return table
 
 
 def caps_table(a_m, b_m, radius_m, inv_len_sq, jv, jw) -> np.ndarray:
@@ -297,7 +300,7 @@ def decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latch
                 else:
                     stop_reason = REASON_NEGATIVE
         if stop_pair < 0 and latch:
-            if v_min > prm[P_RESUME] * 2.0:
+            if v_min >= prm[P_RESUME]:
                 latch = False
             else:
                 stop_pair = 0

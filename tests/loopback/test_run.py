@@ -112,9 +112,9 @@ SIM_ARGS = ("run", "--backend", "sim", "--cycle", "--port", "0", "--status-inter
 LEAN = ("--no-predictor", "--no-fusion")  # tests of the loop/web supervision: fewer processes to start
 
 
-def test_run_sim_smoke_status_api_and_trace(runs, tmp_path):
+def test_run_sim_smoke_status_api_trace_and_sigterm(runs, tmp_path):
     trace = tmp_path / "run.npz"
-    run = runs(*SIM_ARGS, *LEAN, "--duration", "3", "--trace", str(trace))
+    run = runs(*SIM_ARGS, *LEAN, "--trace", str(trace))
     url = run.web_url()
     headers = {"Authorization": f"Bearer {TOKEN}"}
     assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
@@ -123,9 +123,12 @@ def test_run_sim_smoke_status_api_and_trace(runs, tmp_path):
     assert {"robot", "safety", "loop"} <= set(cell)
     assert cell["loop"]["state"] in ("idle", "moving") and cell["robot"]["backend"] == "sim"
     assert cell["safety"]["human"]["source"] == "sim"
+    assert cell["cell"]["processes"] == {"predictor": False, "fusion": False, "gestures": None}
     run.wait_for(r"\]\s+moving\s")
+    time.sleep(1.5)  # > 500 ticks of motion in the trace
+    run.proc.send_signal(signal.SIGTERM)
     assert run.wait() == 0, run.output
-    assert "robot stopped" in run.output and "--duration 3 s elapsed" in run.output
+    assert "SIGTERM received" in run.output and "robot stopped" in run.output
     from cellctl.trace import load_trace
 
     arrays, meta = load_trace(trace)
@@ -135,20 +138,19 @@ def test_run_sim_smoke_status_api_and_trace(runs, tmp_path):
 
 
 def test_ctrl_c_stops_the_robot_and_exits_0(runs):
+    """With every process up (loop, web, predictor, perception): Ctrl-C reaches them all; only the supervisor acts."""
     run = runs(*SIM_ARGS)
+    pids = [int(run.wait_for(pattern).group(1)) for pattern in (
+        r"control loop ready \(pid (\d+)\)", r"web API listening on .* pid (\d+)", r"predictor running \(pid (\d+)\)",
+        r"perception process ready \(pid (\d+)\)")]  # fmt: skip
     run.wait_for(r"\]\s+moving\s")
     os.killpg(run.proc.pid, signal.SIGINT)  # what a terminal sends to the whole job
     assert run.wait() == 0, run.output
     assert "SIGINT received" in run.output
     assert re.search(r"robot stopped \(state idle, max \|qd\| 0\.00\d\d rad/s\)", run.output), run.output
-
-
-def test_sigterm_stops_the_robot_and_exits_0(runs):
-    run = runs(*SIM_ARGS, *LEAN)
-    run.wait_for(r"\]\s+moving\s")
-    run.proc.send_signal(signal.SIGTERM)
-    assert run.wait() == 0, run.output
-    assert "SIGTERM received" in run.output and "robot stopped" in run.output
+    assert "FAULT" not in run.output
+    for pid in pids:  # every child has exited (none was left behind)
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
 
 
 def test_killed_web_process_stops_the_robot_and_ends_the_run(runs):
@@ -314,6 +316,9 @@ def test_demo_trace_of_the_intrusion_passes_the_audit(runs, tmp_path):
     assert run.wait(120) == 0, run.output
     stopped = re.search(r"stopped for a person (\d+\.\d) s", run.output)
     assert stopped and float(stopped.group(1)) > 1.0, run.output  # the operator really blocked the robot
+    # issue 5's done criterion: the predictor warned the operator before the robot slowed for them
+    assert re.search(r"PREDICTOR WARNING \(trajectory \d+\)", run.output), run.output
+    assert re.search(r"slowed for a person \(α < 0\.9\): warned ahead on [1-9]", run.output), run.output
     audit = runs("audit", str(trace))
     assert audit.wait() == 0, audit.output
     assert "verdict: PASS" in audit.output

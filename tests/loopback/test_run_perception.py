@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -116,3 +117,9 @@ def test_bad_input_on_the_channel_is_rejected_and_fusion_keeps_serving(perceptio
     perception.ch.fusion_in.put(GestureEvent(GestureId.STOP, 0.99, time.monotonic()))
     perception.step()
     assert [c.kind for c in perception.ch.mailbox.poll()] == ["stop"]
+
+
+def test_a_bad_landmark_source_fails_the_start_with_its_reason(perception):
+    spec = PerceptionSpec(CellConfig(), perception.ch, parent_pid=0, gesture_source="webcam-please")
+    with pytest.raises(ValueError, match=r"unknown landmark source 'webcam-please': use camera\[:N\], file:PATH.npz"):
+        Perception(spec).start_gestures(threading.Event())

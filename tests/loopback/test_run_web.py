@@ -165,3 +165,78 @@ def test_bind_listener_gives_asyncio_connections_tcp_nodelay():
 
     assert sock.proto == socket.IPPROTO_TCP
     assert asyncio.run(main()) != 0
+
+
+def _warning(trajectory_id: int) -> PredictorWarning:
+    return PredictorWarning(trajectory_id, 1.1, 9.0, 7.9, 0.3, 0.2, 0.0, "tool", "torso", "center", 0.2, "stationary",
+                            "step_back", "I need to pass near the center area")  # fmt: skip
+
+
+def test_run_stats_compare_the_warning_with_the_real_slowdown():
+    """A warning that arrives before the robot slows for the person counts as ahead; one after it as late."""
+    from dataclasses import replace
+
+    from sim_backend.operator import TABLE_FRONT_X_M, Body, Keyframe, Pose, ScriptedOperator
+
+    config = CellConfig()
+    person = ScriptedOperator([Keyframe(0.0, replace(Pose(TABLE_FRONT_X_M, 0.0, yaw_rad=np.pi), lean_m=0.15))], Body())
+    channels = LoopChannels.create(config, predictor=True)
+    handle = create_telemetry(4096, config.loop.max_human_parts)
+    model = model_from_config(config)
+    loop = ControlLoop(config, DoubleBackend(q0_rad=np.array(SWEEP_A_RAD)), SafetyScaler.from_config(model, config),
+                       human_source=OperatorSource(person), warnings=channels.warnings,
+                       telemetry=TelemetryWriter(handle), limits=model.limits)  # fmt: skip
+    try:
+        stats = RunStats(TelemetryReader(handle))
+        channels.warnings.put(_warning(1))  # arrives with the first ticks: before trajectory 1 starts and slows
+        loop.run(max_ticks=5)
+        loop.submit(LoopCommand("path", 0.0, source="test", waypoints_rad=(DEFAULT_CYCLE_RAD[1],)))
+        loop.run(max_ticks=600)
+        stats.update()
+        assert 1 in stats.slowed_at_s and stats.warned_at_s[1] < stats.slowed_at_s[1]
+        loop.submit(LoopCommand("stop", 0.0, source="test"))
+        loop.run(max_ticks=300)
+        loop.submit(LoopCommand("path", 0.0, source="test", waypoints_rad=(DEFAULT_CYCLE_RAD[1],)))
+        loop.run(max_ticks=600)  # trajectory 2 (on towards the person) slows before its warning comes
+        channels.warnings.put(_warning(2))
+        loop.run(max_ticks=20)
+        stats.update()
+        assert stats.warnings == 2 and stats.warned_at_s[2] > stats.slowed_at_s[2]
+        text = stats.predictor_summary()
+        assert "2 warning(s); 2 trajectories slowed for a person" in text
+        assert "warned ahead on 1 (lead" in text and "warned after the slowdown began on 1 (late by" in text
+    finally:
+        channels.unlink()
+        handle.block.unlink()
+
+
+def test_event_lines_for_a_warning_and_for_heavy_modules_in_the_loop():
+    event = LoopEvent("warning", 0.0, "moving", "I need to pass near the center area",
+                      {"trajectory_id": 4, "slowdown_in_s": 2.5, "seconds_lost": 3.0, "suggested_action": "step_back"})
+    assert describe_event(event) == ("PREDICTOR WARNING (trajectory 4): I need to pass near the center area "
+                                     "(slowdown in 2.5 s; 3.0 s lost; suggested: step_back)")  # fmt: skip
+    assert describe_event(LoopEvent("ready", 0.0, "idle", "ticking", {"heavy_modules": []})) is None
+    assert "imported torch" in describe_event(LoopEvent("ready", 0.0, "idle", "ticking", {"heavy_modules": ["torch"]}))
+
+
+def test_fused_commands_from_the_perception_process_show_in_status_and_latest_fused(cell):
+    from cellctl.messages import FusedCommand, FusedId
+
+    _config, _loop, _link, web, _handle = cell
+    fused_channel = Channel.create("fused", slots=4, slot_bytes=16384, writers="many")
+    try:
+        link = ChannelCellLink(WebChannels(web.mailbox, web.telemetry, web.robot_events, web.fusion_in, fused_channel),
+                               CellInfo(backend="double", robot="test double", human_source="sim"))  # fmt: skip
+        assert link.status()["fusion"] == {"last_fused": None, "fused": 0} and link.latest_fused() == []
+        voice = VoiceInput(VoiceId.PUT_OBJECT_IN_GIVEN_AREA, 1.0, area="left", text="put it left")
+        fused_channel.put(FusedCommand(FusedId.PLACE_OBJECT_GIVEN_AREA, 0.98, 3.1, area="left", voices=(voice,)))
+        fused_channel.put("not a fused command")  # ignored, not shown
+        status = link.status()["fusion"]
+        assert status["fused"] == 1 and status["last_fused"]["command"] == "PLACE_OBJECT_GIVEN_AREA"
+        assert status["last_fused"]["area"] == "left" and status["last_fused"]["voices"] == ["PUT_OBJECT_IN_GIVEN_AREA"]
+        assert [f.command for f in link.latest_fused()] == [FusedId.PLACE_OBJECT_GIVEN_AREA]
+        web.robot_events.put(_warning(3))
+        link.poll_robot_events()
+        assert link.status()["predictor"]["warnings"] == 1
+    finally:
+        fused_channel.unlink()

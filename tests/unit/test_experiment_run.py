@@ -78,3 +78,28 @@ def test_bad_options_are_refused_with_a_message(tmp_path, capsys):
     assert "--parts" in capsys.readouterr().err
     assert cellctl_main(["experiment", "--participants", "0", "--out", str(tmp_path)]) == 2
     assert "experiment.participants" in capsys.readouterr().err
+
+
+def test_downtime_definition_tick_by_tick():
+    from types import SimpleNamespace
+
+    from cellctl.control.state_machine import LoopState
+    from cellctl.experiment.cell import Metrics
+    from cellctl.task.layer import Hold, Phase
+
+    m = Metrics(alpha_down=0.1)
+    motion = SimpleNamespace(started=True, pending=False)
+    task = SimpleNamespace(phase=Phase.CARRY, motion=motion, hold=None)
+    m.tick(1.0, task, LoopState.MOVING, 1.0, False)  # moving at full speed: busy, not down
+    m.tick(1.0, task, LoopState.MOVING, 0.05, True)  # crawling for safety: down (safety)
+    m.tick(1.0, task, LoopState.IDLE, 0.0, False)  # the motion just ended: neither
+    task.hold = Hold.PAUSE
+    m.tick(1.0, task, LoopState.PAUSED, 0.0, False)  # paused by the operator: down (held)
+    task.hold, motion.pending = Hold.STOP, True
+    m.tick(1.0, task, LoopState.IDLE, 0.0, False)  # stopped with the rest of the motion to do: down (held)
+    task.hold, motion.pending = Hold.BLOCKED, False
+    m.tick(1.0, task, LoopState.MOVING, 0.0, True)  # waiting for the way to clear, under SSM: down (safety)
+    task.phase, task.hold = Phase.WAIT_AREA, None
+    m.tick(1.0, task, LoopState.IDLE, 0.0, False)  # waiting for the operator's input: not down
+    assert (m.downtime_s, m.downtime_safety_s, m.downtime_held_s) == (4.0, 2.0, 2.0)
+    assert (m.moving_s, m.waiting_input_s, m.protective_stop_s) == (5.0, 1.0, 2.0)

@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from cellctl.config import CellConfig
 from cellctl.gestures.dataset import Windows
@@ -32,6 +33,15 @@ from cellctl.messages import GestureId
 
 CONFIG = CellConfig()
 SCENE = Scene.from_config(CONFIG)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Batch-1 inference runs best on one thread (as the gesture process does); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,21 @@ import importlib.util
 import json
 
 import pytest
+import torch
 
 from cellctl.cli import main
 from cellctl.gestures.model import GestureModel
 from cellctl.gestures.recording import load_recording
 from cellctl.messages import GestureId
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Batch-1 inference runs best on one thread (as the gesture process does); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def test_generate_then_detect_place_it_there(tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from cellctl.config import CellConfig
 from cellctl.gestures.dataset import WindowSpec, sequence_windows, window_label
@@ -18,6 +19,15 @@ from cellctl.messages import GestureId
 
 SCENE = Scene.from_config(CellConfig())
 BLOCK = {name: slice(a, b) for name, a, b in FEATURE_LAYOUT}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Batch-1 inference runs best on one thread (as the gesture process does); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def clean_clip(gesture=GestureId.POINT_AT, seed=0, **kw):

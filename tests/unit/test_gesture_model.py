@@ -25,6 +25,15 @@ from cellctl.gestures.train import TrainSettings, train_and_save
 SCENE = Scene.from_config(CellConfig())
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Batch-1 inference runs best on one thread (as the gesture process does); restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def shipped() -> GestureModel:
     return GestureModel.load()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from cellctl.kinematics import default_limits
 from cellctl.planning import JointPath
@@ -134,3 +136,79 @@ def test_sample_is_vectorized(path):
     assert q.shape == (3, 6) and dq.shape == (3, 6)
     np.testing.assert_allclose(q[1], path.at(0.5).q_rad)
     np.testing.assert_allclose(dq[2], path.at(1.0).dq_ds)
+
+
+# ------------------------------------------------------------------------------ any pair of waypoints plans
+def check_straight_move(path: JointPath, q0: np.ndarray, q1: np.ndarray, v_max, a_max, n: int = 301) -> None:
+    """Endpoints at rest, a straight line in joint space, monotone progress, joint limits respected."""
+    assert len(path.waypoints_rad) == 2 and 0.0 < path.duration_s < 60.0
+    np.testing.assert_array_equal(path.at(0.0).q_rad, q0)
+    np.testing.assert_array_equal(path.at(path.duration_s).q_rad, q1)
+    np.testing.assert_array_equal(path.at(path.duration_s).dq_ds, np.zeros(6))
+    delta = q1 - q0
+    s = np.linspace(0.0, path.duration_s, n)
+    q, dq = path.sample(s)
+    u = (q - q0) @ delta / (delta @ delta)
+    scale = max(1.0, float(np.abs(delta).max()))
+    assert np.abs(q - (q0 + u[:, None] * delta)).max() <= 1e-12 * scale  # on the line
+    assert (np.diff(u) >= -1e-12).all() and abs(u[0]) < 1e-15 and abs(u[-1] - 1.0) < 1e-12  # monotone, 0 → 1
+    still = delta == 0.0
+    assert (q[:, still] == q0[still]).all() and (dq[:, still] == 0.0).all()  # still joints stay exactly still
+    assert (np.abs(dq) <= np.asarray(v_max) + 1e-9).all()
+    ddq = np.array([path.at(x).d2q_ds2 for x in s])
+    assert (np.abs(ddq) <= np.asarray(a_max) + 1e-9).all()
+
+
+def test_single_wrist_move_of_a_tenth_of_a_radian_plans():
+    """The loop engineer's case: wrist 2 alone from −1.57 to −1.47 rad at the default limits failed in ruckig
+    (the distance is the boundary 2a³/j² = 0.1 rad where the acceleration limit is reached exactly)."""
+    q0 = np.array([0.0, -1.2, 1.2, -1.57, -1.57, 0.0])
+    q1 = q0.copy()
+    q1[4] = -1.47
+    for kwargs in ({}, {"qdd_nominal": 1.4}, {"qd_scale": 0.5}):
+        path = JointPath.from_waypoints([q0, q1], LIMITS, **kwargs)
+        a_max = kwargs.get("qdd_nominal", LIMITS.qdd_max_rad_s2)
+        check_straight_move(path, q0, q1, LIMITS.qd_max_rad_s * kwargs.get("qd_scale", 1.0), a_max)
+    boundary = 2 * 5.0**3 / 50.0**2
+    assert boundary == pytest.approx(0.1)
+    assert JointPath.from_waypoints([q0, q1], LIMITS).duration_s == pytest.approx(0.4, rel=1e-5)  # 4·a/j
+
+
+_BOUNDARIES = (0.1, 2 * 1.4**3 / 50.0**2, 2 * 0.7**3 / 50.0**2)  # 2a³/j² for a = 5, 1.4, 0.7 and j = 50
+
+
+@st.composite
+def waypoint_pairs(draw):
+    """Two distinct waypoints within the limits: random, single-joint, tiny, and at ruckig's boundary distances."""
+    lo, hi = LIMITS.q_min_rad, LIMITS.q_max_rad
+    q0 = np.array([draw(st.floats(float(lo[j]) + 0.5, float(hi[j]) - 0.5)) for j in range(6)])
+    kind = draw(st.sampled_from(["random", "single", "few", "tiny", "boundary"]))
+    delta = np.zeros(6)
+    if kind == "random":
+        delta = np.array([draw(st.floats(-2.0, 2.0)) for _ in range(6)])
+    else:
+        joints = [draw(st.integers(0, 5))] if kind != "few" else draw(st.lists(st.integers(0, 5), min_size=1,
+                                                                                max_size=3, unique=True))
+        for j in joints:
+            if kind == "tiny":
+                size = 10.0 ** draw(st.floats(-11.0, -3.0))
+            elif kind == "boundary":
+                size = draw(st.sampled_from(_BOUNDARIES)) * (1.0 + draw(st.integers(-4, 4)) * 2.0**-52)
+            else:
+                size = draw(st.floats(1e-6, 0.5))
+            delta[j] = size * draw(st.sampled_from([-1.0, 1.0]))
+    q1 = np.clip(q0 + delta, lo, hi)
+    if kind == "boundary":  # make the lead joint's distance land on the boundary in floating point too
+        j = int(np.argmax(np.abs(delta)))
+        q1[j] = q0[j] + delta[j]
+    assume(np.abs(q1 - q0).max() > 1e-12)
+    return q0, q1, draw(st.sampled_from([None, 1.4, 0.7])), draw(st.sampled_from([1.0, 0.5, 0.1]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(waypoint_pairs())
+def test_property_any_pair_of_distinct_waypoints_plans_a_straight_move(case):
+    q0, q1, qdd_nominal, qd_scale = case
+    path = JointPath.from_waypoints([q0, q1], LIMITS, qd_scale=qd_scale, qdd_nominal=qdd_nominal)
+    a_max = LIMITS.qdd_max_rad_s2 if qdd_nominal is None else np.full(6, qdd_nominal)
+    check_straight_move(path, q0, q1, LIMITS.qd_max_rad_s * qd_scale, a_max, n=101)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cellctl.kinematics import CapsuleState, build_ur10e
-from cellctl.safety import HumanRules, HumanState, SafetyScaler, SsmParams
+from cellctl.safety import HumanRules, HumanState, SafetyScaler, SsmParams, check_human
 from cellctl.safety.geometry import HumanSide, pair_core
 
 kernels = pytest.importorskip("cellctl.safety.kernels")
@@ -47,6 +47,8 @@ def random_human(rng: np.random.Generator, caps: CapsuleState, stamp: float = NO
         gap = rng.choice([rng.uniform(-0.05, 0.0), rng.uniform(0.0, 0.6), rng.uniform(0.6, 2.0)], p=[0.1, 0.6, 0.3])
         a[i] = p + u * (caps.radius_m[k] + r[i] + gap)
         b[i] = a[i] if rng.uniform() < 0.4 else a[i] + rng.normal(size=3) * rng.uniform(0.0, 0.3)
+    if n >= 2 and rng.uniform() < 0.2:  # a duplicated part (two keypoints at one place): exact ties between rows
+        a[-1], b[-1], r[-1] = a[0], b[0], r[0]
     a, b = np.clip(a, -2.9, 2.9), np.clip(b, -2.9, 2.9)
     a[:, 2], b[:, 2] = np.clip(a[:, 2], -0.45, 2.4), np.clip(b[:, 2], -0.45, 2.4)
     velocity = rng.normal(size=(n, 3)) * 1.5 if rng.uniform() < 0.3 else None
@@ -85,8 +87,10 @@ def assert_same(got, ref, context: str) -> None:
         assert abs(got.min_separation_m - ref.min_separation_m) <= 1e-9, context
     assert got.v_lim_m_s == pytest.approx(ref.v_lim_m_s, abs=1e-9), context
     assert got.v_approach_m_s == pytest.approx(ref.v_approach_m_s, abs=1e-9), context
-    # The reported pair: the same, unless two pairs tie to rounding (e.g. wrist1 and wrist2 share an end point).
-    assert got.human_part == ref.human_part or got.robot_part == ref.robot_part, context
+    # The reported pair: the same (exact ties go to the first pair, as numpy's argmin), unless two pairs tie only
+    # to rounding: wrist1 and wrist2 share an end point and a radius, so a human point beyond it is equally near.
+    if (got.robot_part, got.human_part) != (ref.robot_part, ref.human_part):
+        assert got.human_part == ref.human_part and {got.robot_part, ref.robot_part} == {"wrist1", "wrist2"}, context
 
 
 @pytest.mark.parametrize("params_name", list(PARAM_SETS))
@@ -265,3 +269,34 @@ def test_non_serial_model_is_detected():
     other = pin.Model()
     other.addJoint(0, pin.JointModelRX(), pin.SE3.Identity(), "j1")
     assert _serial_rz_chain(dataclasses.replace(model, pin_model=other)) is None
+
+
+def test_fast_human_check_never_accepts_invalid_data():
+    """check_human's few-call fast path accepts only finite data with radii ≥ 0 inside the box (own oracle)."""
+    from cellctl.safety.human import _plainly_valid
+
+    rng = np.random.default_rng(21)
+    wide = HumanRules(workspace_min_m=(-np.inf, -3.0, -0.5), workspace_max_m=(np.inf, 3.0, 2.5))
+    accepted = rejected = 0
+    for i in range(3000):
+        n = int(rng.integers(1, 6))
+        a = rng.uniform([-3.1, -3.1, -0.6], [3.1, 3.1, 2.6], (n, 3))
+        b = a + rng.normal(size=(n, 3)) * 0.05
+        r = rng.uniform(-0.02, 0.3, n)
+        v = rng.normal(size=(n, 3)) if rng.uniform() < 0.5 else None
+        for arr in (a, b, r) + ((v,) if v is not None else ()):
+            if rng.uniform() < 0.05:
+                arr.flat[int(rng.integers(arr.size))] = rng.choice([np.nan, np.inf, -np.inf])
+        rules = wide if i % 3 == 0 else RULES
+        lo, hi = np.asarray(rules.workspace_min_m), np.asarray(rules.workspace_max_m)
+        finite = np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(r).all()
+        inside = ((a >= lo) & (a <= hi) & (b >= lo) & (b <= hi)).all()
+        truly_valid = finite and (r >= 0).all() and (v is None or np.isfinite(v).all()) and inside
+        fast = _plainly_valid(a, b, r, v, rules)
+        assert not fast or truly_valid, (a, b, r, v, rules)
+        assert fast or not truly_valid  # and every valid state takes the fast path
+        accepted += fast
+        rejected += not truly_valid
+        if truly_valid:
+            assert check_human(HumanState(a, b, r, NOW, v), NOW, rules) is None
+    assert accepted > 300 and rejected > 300
