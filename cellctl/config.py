@@ -86,6 +86,8 @@ class SsmConfig:
     z_human_m: float = _f(0.05, "human position uncertainty Z_d", lo=0.0, hi=1.0)
     z_robot_m: float = _f(0.01, "robot position uncertainty Z_r", lo=0.0, hi=0.5)
     solver: str = _f("closed_form", "scaling LP solver", choices=("closed_form", "piqp"))
+    engine: str = _f("auto", "safety computation: compiled kernels, the numpy reference, auto = numba if it imports",
+                     choices=("auto", "numba", "numpy"))
     resume_margin_m_s: float = _f(0.05, "v_lim every pair must exceed to leave a protective stop", lo=0.0, hi=2.0)
 
 
@@ -243,7 +245,7 @@ class GesturesConfig:
     landmark_noise_m: float = _f(0.01, "1-sigma landmark position noise, for the pointing uncertainty", lo=0.0, hi=0.5)
     pointing_bias_rad: float = _f(0.05, "1-sigma aiming error of a pointing person (uncertainty floor)", lo=0.0, hi=1.0)
     pointing_filter_frames: int = _f(9, "median filter length of the pointing ray, frames", lo=1, hi=120)
-    area_hysteresis_m: float = _f(0.05, "a new area must be this much nearer before the target switches", lo=0.0, hi=1.0)
+    area_hysteresis_m: float = _f(0.05, "a new area must be this much nearer to switch the target", lo=0.0, hi=1.0)
     pointing_max_spread_rad: float = _f(
         0.1, "the area changes only while the ray's spread over the filter is below this", lo=0.0, hi=3.2
     )

@@ -174,6 +174,7 @@ class RunResult:
     warnings: int
     prompts: int
     prompts_answered: int
+    move_questions: int
     replans: int
     replans_found: int
     stops: int
@@ -404,6 +405,7 @@ class VirtualCell:
             protective_stop_s=m.protective_stop_s, robot_done_s=robot_done, operator_done_s=operator_done,
             warnings=self.predictor.stats.warnings if self.predictor is not None else 0,
             prompts=len(prompts), prompts_answered=sum(pr.state.value == "answered" for pr in prompts),
+            move_questions=sum(pr.spec.dialog in ("MoveAway", "RobotStoppedScaling") for pr in prompts),
             replans=len(replans), replans_found=sum(bool(e.data.get("found")) for e in replans),
             stops=sum(1 for e in task.log if e.kind == "hold" and e.text == Hold.STOP.value),
             holds=kinds["hold"], made_room=p.counters["made_room"], complied=p.counters["comply"],

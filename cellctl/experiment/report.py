@@ -89,15 +89,17 @@ def plot(path: Path, title: str, values: dict[str, list[float]], paper: dict[str
     data = [values[m] for m in MODES]
     if all(data):
         ax.boxplot(data, tick_labels=list(MODES), widths=0.45, showmeans=True)
-        for a, b in zip(*data, strict=True):
-            ax.plot([1, 2], [a, b], color="0.7", lw=0.8, zorder=1)
+        jitter = np.linspace(-0.06, 0.06, len(data[0])) if len(data[0]) > 1 else np.zeros(1)
+        for k, (a, b) in enumerate(zip(*data, strict=True)):  # one line per participant
+            ax.plot([1 + jitter[k], 2 + jitter[k]], [a, b], color="0.7", lw=0.8, zorder=1)
         for i, d in enumerate(data, start=1):
-            ax.scatter(np.full(len(d), i) + np.linspace(-0.06, 0.06, len(d)), d, s=14, zorder=3)
+            ax.scatter(i + jitter, d, s=14, zorder=3)
     ax.scatter([1, 2], [paper["baseline"], paper["proposed"]], marker="D", color="crimson", zorder=4,
                label="paper (mean)")  # fmt: skip
     ax.set_xticks([1, 2], list(MODES))
     ax.set_ylabel(f"{title} (s)")
-    ax.set_title(f"{title} per mode (simulation, n = {len(data[0])})")
+    ax.set_title(f"{title} per mode (simulation, n = {len(data[0])})", fontsize=10)
+    ax.set_xlabel("box: quartiles, orange line: median, green triangle: mean", fontsize=7)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -240,10 +242,18 @@ def _where_not(plan, results: list[RunResult], a: Analysis) -> list[str]:
     gains = np.array([runs[(p, "baseline")].downtime_s - runs[(p, "proposed")].downtime_s for p in a.complete])
     exec_gains = np.array([runs[(p, "baseline")].exec_time_s - runs[(p, "proposed")].exec_time_s for p in a.complete])
     lines += ["| parameter | r with downtime gain | r with execution-time gain |", "|---|---:|---:|"]
+    strongest = ("", 0.0)
     for name in ("comply_probability", "glance_interval_s", "reaction_median_s", "intrude_probability",
                  "walk_speed_m_s", "assembly_median_s", "forget_probability", "point_probability"):  # fmt: skip
         x = np.array([getattr(plan.params[p], name) for p in a.complete])
-        lines.append(f"| {name} | {_r(x, gains):+.2f} | {_r(x, exec_gains):+.2f} |")
+        r = _r(x, gains)
+        lines.append(f"| {name} | {r:+.2f} | {_r(x, exec_gains):+.2f} |")
+        if math.isfinite(r) and abs(r) > abs(strongest[1]):
+            strongest = (name, r)
+    if strongest[0]:
+        more = "more" if strongest[1] > 0 else "less"
+        lines += ["", f"The downtime gain goes most with `{strongest[0]}` (r = {strongest[1]:+.2f}): the higher it is, "
+                  f"the {more} the person gains from being told."]  # fmt: skip
     return lines
 
 
@@ -270,6 +280,20 @@ def _mechanics(results: list[RunResult]) -> list[str]:
                      f"{m('complied'):.1f} / {m('declined'):.1f} | {m('replans'):.1f} ({m('replans_found'):.1f}) | "
                      f"{m('stops'):.1f} | {m('protective_stop_s'):.1f} | {m('downtime_safety_s'):.1f} | "
                      f"{m('downtime_held_s'):.1f} | {m('waiting_input_s'):.1f} |")  # fmt: skip
+    done = [r for r in results if r.completed]
+    if done:
+        person_last = sum(r.operator_done_s > r.robot_done_s for r in done)
+        gap = float(np.mean([r.operator_done_s - r.robot_done_s for r in done]))
+        lines += ["", f"In {person_last} of {len(done)} runs the person finished after the robot (by {gap:.0f} s on "
+                  "average): execution time then ends with the person's own work, which the robot's speed changes "
+                  "only indirectly."]  # fmt: skip
+        asked = [r for r in done if r.mode == "proposed" and r.move_questions]
+        if asked:
+            answered = sum(r.complied + r.declined for r in asked) / sum(r.move_questions for r in asked)
+            lines += ["", f"Of the proposed mode's \"can you move?\" questions (predictor warnings and \"I'm getting "
+                      f"too close\" prompts), {100 * answered:.0f} % were answered (\"yes\" and making room, or \"I "
+                      "can't move\"); the others were withdrawn — the motion they were about had ended or been "
+                      "replaced — before the person had heard the gist and reacted."]  # fmt: skip
     return lines
 
 
@@ -304,6 +328,10 @@ def _assumptions(cfg) -> list[str]:
         "- the same person meets the same parts, areas, habits and missing parts in both modes (common random "
         "numbers); reactions are drawn as they happen. The person does not learn: the mode order has no effect "
         "here, unlike with real participants.",
+        "",
+        "While the model was built, single runs of a few participants were run to find bugs (behaviour not as "
+        "documented); the distributions above were not changed after any result was seen, and nothing was fitted "
+        "to the paper's figures.",
     ]  # fmt: skip
 
 

@@ -2,16 +2,18 @@
 
 Per frame: the resampler decides how many model ticks the frame fills (the model's rate, R7); a frame
 that fills any is encoded (the same encoder as training) and its row enters a sliding window of the
-model's length; with the window full, the classifier runs once. A class counts when its probability is at
-least ``gestures.confidence_threshold`` and it is not NO_GESTURE; it becomes an event after
+model's length; with the window full, the classifier runs once. A class counts when its probability
+is at least ``gestures.confidence_threshold`` and it is not NO_GESTURE; it becomes an event after
 ``gestures.debounce_windows`` consecutive agreeing windows. A held gesture is reported again every
-``gestures.repeat_s`` (and a point-at again when its area changes); after a window without it, the
-next occurrence is a new event. Gestures made while the shoulder centre is outside the operator zone
-are ignored (R12). A POINT_AT event carries the filtered point-at area and its angular uncertainty;
-the point-at filter runs only while the classifier's top class is POINT_AT (or a point-at is active),
-over the last ``gestures.pointing_filter_frames`` frames, and keeps its area through a brief loss of
-the arm. A POINT_AT counts only while the filtered ray meets the table plane (an arm held level, up,
-or not seen is not pointing at the table).
+``gestures.repeat_s`` (and a point-at again when its area changes); once ``debounce_windows``
+consecutive windows show no gesture, the next occurrence is a new event (a single flicker is not).
+Gestures made while the shoulder centre is outside the operator zone are ignored (R12).
+
+A POINT_AT event carries the filtered point-at area and its angular uncertainty. The point-at filter
+runs only while the classifier's top class is POINT_AT (or a point-at is active), over the last
+``gestures.pointing_filter_frames`` frames, and keeps its area through a brief loss of the arm. A
+POINT_AT counts only while the filtered ray meets the table plane (an arm held level, up, or not seen
+is not pointing at the table).
 
 The process that runs this owns torch; the control loop never imports this module.
 """
@@ -93,7 +95,7 @@ class GestureRecognizer:
     def _reset_votes(self) -> None:
         self._streak_class = GestureId.NO_GESTURE
         self._streak = 0
-        self._streak_conf: list[float] = []
+        self._streak_conf: deque[float] = deque(maxlen=self.settings.debounce_windows)
         self._active: GestureId = GestureId.NO_GESTURE
         self._active_area: str | None = None
         self._last_emit_s = -np.inf
@@ -176,13 +178,14 @@ class GestureRecognizer:
     def _vote(self, candidate: GestureId, conf: float, stamp_s: float) -> GestureEvent | None:
         if candidate == self._streak_class:
             self._streak += 1
-            self._streak_conf.append(conf)
         else:
-            self._streak_class, self._streak, self._streak_conf = candidate, 1, [conf]
-        if candidate == GestureId.NO_GESTURE:
-            self._active, self._active_area = GestureId.NO_GESTURE, None
-            return None
+            self._streak_class, self._streak = candidate, 1
+            self._streak_conf.clear()
+        self._streak_conf.append(conf)
         if self._streak < self.settings.debounce_windows:
+            return None
+        if candidate == GestureId.NO_GESTURE:  # released for as long as it takes to recognise: re-armed
+            self._active, self._active_area = GestureId.NO_GESTURE, None
             return None
         area, sigma = None, None
         if candidate == GestureId.POINT_AT and self._filter is not None:
@@ -196,7 +199,7 @@ class GestureRecognizer:
             return None
         self._active, self._active_area, self._last_emit_s = candidate, area, stamp_s
         self.stats.events += 1
-        confidence = float(np.mean(self._streak_conf[-self.settings.debounce_windows:]))
+        confidence = float(np.mean(self._streak_conf))
         return GestureEvent(candidate, confidence, float(stamp_s), area, sigma)
 
 

@@ -59,10 +59,11 @@ class _Segment:
         self.length = float(abs(self.delta[self.lead]))  # x runs from 0 to length (radians of the lead joint)
         self._unit = self.delta / self.length  # dq/dx; |unit| ≤ 1, exactly ±1 at the lead joint
         moving = self._unit != 0.0
-        scale = 1.0 / np.abs(self._unit[moving])  # limit on x from joint j's limit: limit_j / |Δ_j / L|
-        v_x = float(np.min(np.asarray(v_max, dtype=float)[moving] * scale))
-        a_x = float(np.min(np.asarray(a_max, dtype=float)[moving] * scale))
-        j_x = float(np.min(np.asarray(j_max, dtype=float)[moving] * scale))
+        with np.errstate(over="ignore", divide="ignore"):  # a joint that barely moves limits nothing (inf)
+            scale = 1.0 / np.abs(self._unit[moving])  # limit on x from joint j's limit: limit_j / |Δ_j / L|
+            v_x = float(np.min(np.asarray(v_max, dtype=float)[moving] * scale))
+            a_x = float(np.min(np.asarray(a_max, dtype=float)[moving] * scale))
+            j_x = float(np.min(np.asarray(j_max, dtype=float)[moving] * scale))
         self.traj = self._plan(v_x, a_x, j_x)
         self.duration = float(self.traj.duration)
 

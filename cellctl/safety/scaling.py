@@ -184,14 +184,16 @@ class SafetyScaler:
         self._human_side: tuple | None = None
         self._fresh_caps: CapsuleState | None = None
         self._kernels = None
+        self._serial_chain = False  # the compiled engine has its own FK of the model's chain
         self.engine = "numpy"
         if solver == "closed_form" and engine != "numpy":
             self._setup_kernels(engine == "numba")
 
     @classmethod
     def from_config(cls, model: RobotModel, config) -> SafetyScaler:
-        """From a :class:`cellctl.config.CellConfig` (its ``ssm`` and ``human`` sections)."""
-        return cls(model, SsmParams.from_config(config.ssm), HumanRules.from_config(config.human), config.ssm.solver)
+        """From a :class:`cellctl.config.CellConfig` (its ``ssm`` and ``human`` sections; ``ssm.engine``)."""
+        return cls(model, SsmParams.from_config(config.ssm), HumanRules.from_config(config.human), config.ssm.solver,
+                   config.ssm.engine)
 
     @property
     def latched(self) -> bool:
@@ -207,16 +209,11 @@ class SafetyScaler:
         """α at configuration ``q_rad`` with measured ``qd_rad_s`` and path velocity ``qd_path_rad_s``
         (``q'(s)·ṡ_nom``, the joint velocity at α = 1), for the human state at time ``now_s``."""
         q = np.asarray(q_rad, dtype=float)
-        if self._serial_chain and q.shape == (6,):  # the kernel checks that q is finite
-            return self._scale_compiled(q, qd_rad_s, qd_path_rad_s, human, now_s)
-        if q.shape != (6,) or not math.isfinite(q.sum()):
+        if q.shape != (6,):
             return self._error(f"non-finite or malformed joint position (shape {q.shape})")
-        caps = self._kin.capsule_state(q)
-        self._fresh_caps = caps  # computed here from a finite q: no need to re-check it
-        try:
-            return self.scale_capsules(caps, qd_rad_s, qd_path_rad_s, human, now_s)
-        finally:
-            self._fresh_caps = None
+        if self._serial_chain:  # the compiled engine with its own FK (it checks that q is finite)
+            return self._scale_compiled(q, qd_rad_s, qd_path_rad_s, human, now_s)
+        return self._scale_reference(q, qd_rad_s, qd_path_rad_s, human, now_s)
 
     def scale_capsules(
         self, caps: CapsuleState, qd_rad_s, qd_path_rad_s, human: HumanState | None, now_s: float
@@ -287,8 +284,6 @@ class SafetyScaler:
         self._warm_up(chain is not None)
         self._serial_chain = chain is not None
 
-    _serial_chain = False  # class default: the numpy engine (and a non-serial model) use Kinematics
-
     def _warm_up(self, serial: bool) -> None:
         """Run the kernel once per mode with the runtime types (compiles or loads the cache; no state change)."""
         k = self._kernels
@@ -323,11 +318,11 @@ class SafetyScaler:
         return self._run_kernel(None, qd, d, human)
 
     def _scale_reference(self, q: np.ndarray, qd_rad_s, qd_path_rad_s, human, now_s: float) -> ScalingResult:
-        """The checks of :meth:`scale` in the reference's order (an error or a stop, here)."""
+        """:meth:`scale` through Pinocchio's capsule state and :meth:`scale_capsules` (the reference order of checks)."""
         if not math.isfinite(q.sum()):
             return self._error(f"non-finite or malformed joint position (shape {q.shape})")
         caps = self._kin.capsule_state(q)
-        self._fresh_caps = caps
+        self._fresh_caps = caps  # computed here from a finite q: no need to re-check it
         try:
             return self.scale_capsules(caps, qd_rad_s, qd_path_rad_s, human, now_s)
         finally:

@@ -84,7 +84,7 @@ FAILURE_MODES = {
 @pytest.mark.parametrize("mode", list(FAILURE_MODES))
 def test_failure_modes(model, mode):
     augment, transform, minimum = FAILURE_MODES[mode]
-    clips = heldout_clips(8, seed=11, scene=SCENE, augment=augment)
+    clips = heldout_clips(10, seed=11, scene=SCENE, augment=augment)
     if transform is not None:
         clips = [transform(c) for c in clips]
     windows = clips_windows(model, clips)
@@ -100,7 +100,7 @@ def test_missing_hands_are_encoded_as_absent_in_the_failure_mode_data(model):
 
 
 def test_live_recogniser_events_for_every_class(model):
-    clips = heldout_clips(4, seed=13, scene=SCENE)
+    clips = heldout_clips(8, seed=13, scene=SCENE)
     score = score_events(model, clips, CONFIG)
     for name, (ok, total) in score.per_class_detected.items():
         assert ok >= total - 1, f"{name}: {ok}/{total}"
@@ -109,17 +109,17 @@ def test_live_recogniser_events_for_every_class(model):
 
 
 def test_idle_motion_false_positive_rate_is_bounded(model):
-    """R8: idle and "doing something else" motion: every idle activity, twice."""
+    """R8: idle and "doing something else" motion: every idle activity, four times."""
     clips = [make_clip(GestureId.NO_GESTURE, rng_for(17, "test", i), SCENE, variant=v)
-             for i, v in enumerate(IDLE_VARIANTS * 2)]
+             for i, v in enumerate(IDLE_VARIANTS * 4)]
     score = score_events(model, clips, CONFIG)
-    assert score.idle_clips_with_event <= 1
-    assert score.false_events_per_min <= 1.5
+    assert score.idle_clips_with_event <= 2
+    assert score.false_events_per_min <= 1.0
 
 
 def test_stop_is_recognised_soon_after_the_hand_is_up(model):
     delays = []
-    for i in range(4):
+    for i in range(8):
         clip = make_clip(GestureId.STOP, rng_for(19, "test", i), SCENE, end_in_hold=False)
         rec = GestureRecognizer(model, clip.geometry, RecognizerSettings.from_config(CONFIG))
         hold_start = clip.sequence.stamps_s[np.argmax(clip.labels == int(GestureId.STOP))]

@@ -153,3 +153,15 @@ def test_tiny_training_run_writes_a_loadable_model(tmp_path):
     assert meta["training"]["seed"] == 3 and meta["training"]["epochs_run"] == result.epochs_run
     x = datasets[1].x[:5]
     np.testing.assert_allclose(loaded.predict_proba(x), result.model.predict_proba(x), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_full_training_run_reproduces_a_shippable_model(tmp_path):
+    """`cellctl gestures train` with its defaults (minutes on 2 cores): the shipped model's recipe."""
+    from cellctl.gestures.evaluate import clips_windows, heldout_clips, score_windows
+
+    path, result = train_and_save(TrainSettings(), SCENE, tmp_path, log=lambda _m: None)
+    assert result.val_accuracy >= 0.97
+    model = GestureModel.load(path)
+    score = score_windows(model, clips_windows(model, heldout_clips(25, seed=7, scene=SCENE)))
+    assert score.accuracy >= 0.95

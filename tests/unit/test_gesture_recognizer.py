@@ -85,13 +85,19 @@ def test_flicker_does_not_fire_and_other_class_breaks_streak():
 
 
 def test_held_gesture_repeats_after_repeat_s_and_rearms_after_release():
-    rows = [PAUSE] * 25 + [NO] + [PAUSE] * 3
+    rows = [PAUSE] * 25 + [NO, NO] + [PAUSE] * 3
     stamps = [0.1 * k for k in range(2 + len(rows))]
     events, _, _ = run(rows, stamps, RecognizerSettings(repeat_s=0.95))
     times = [round(t, 2) for t, _ in events]
-    # first at 0.3, again 1.0 s later (1.3, 2.3), then NO at 2.7, then a fresh PAUSE after two windows at 2.9
-    assert times == [0.3, 1.3, 2.3, 2.9]
+    # first at 0.3, again a repeat period later (1.3, 2.3); NO at 2.7 and 2.8 releases it; a fresh PAUSE
+    # is a new event once it has been seen in two windows (3.0)
+    assert times == [0.3, 1.3, 2.3, 3.0]
     assert {e.gesture for _, e in events} == {GestureId.PAUSE}
+
+
+def test_one_flickering_window_in_a_hold_is_not_a_new_event():
+    events, _, _ = run([STOP] * 5 + [NO] + [STOP] * 5, [0.1 * k for k in range(13)])
+    assert [round(t, 2) for t, _ in events] == [0.3]
 
 
 def test_point_at_carries_area_and_reemits_when_area_changes():

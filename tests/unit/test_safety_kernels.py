@@ -257,6 +257,12 @@ def test_engines_and_fallbacks(model):
         SafetyScaler(model, SsmParams(), RULES, engine="cuda")
     fresh = SafetyScaler(model, SsmParams(), RULES)
     assert not fresh.latched  # the warm-up leaves no trace
+    from cellctl.config import ConfigError, parse_config
+
+    assert SafetyScaler.from_config(model, parse_config({"ssm": {"engine": "numpy"}})).engine == "numpy"
+    assert SafetyScaler.from_config(model, parse_config({})).engine == "numba"
+    with pytest.raises(ConfigError, match="engine"):
+        parse_config({"ssm": {"engine": "fortran"}})
 
 
 def test_non_serial_model_is_detected():
@@ -300,3 +306,16 @@ def test_fast_human_check_never_accepts_invalid_data():
         if truly_valid:
             assert check_human(HumanState(a, b, r, NOW, v), NOW, rules) is None
     assert accepted > 300 and rejected > 300
+
+
+def test_the_compiled_engine_imports_neither_torch_nor_the_web_stack():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from cellctl.kinematics import build_ur10e; from cellctl.safety import HumanRules, SafetyScaler,"
+        " SsmParams; s = SafetyScaler(build_ur10e(), SsmParams(), HumanRules()); "
+        "print(s.engine, [m for m in ('torch', 'fastapi', 'uvicorn', 'starlette') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240, check=True)
+    assert out.stdout.strip() == "numba []", out.stdout + out.stderr
