@@ -318,7 +318,7 @@ class SafetyScaler:
         return self._run_kernel(None, qd, d, human)
 
     def _scale_reference(self, q: np.ndarray, qd_rad_s, qd_path_rad_s, human, now_s: float) -> ScalingResult:
-        """:meth:`scale` through Pinocchio's capsule state and :meth:`scale_capsules` (the reference order of checks)."""
+        """:meth:`scale` via Pinocchio's capsule state and :meth:`scale_capsules` (the reference order of checks)."""
         if not math.isfinite(q.sum()):
             return self._error(f"non-finite or malformed joint position (shape {q.shape})")
         caps = self._kin.capsule_state(q)
@@ -363,9 +363,7 @@ class SafetyScaler:
         robot_part = human_part = ""
         if pair >= 0:
             r, h = divmod(pair, table.shape[0])
-            names = self._robot_names
-            robot_part = names[r] if r < len(names) else self._robot_part(r)
-            human_part = human.part_name(h)
+            robot_part, human_part = self._robot_part(r), human.part_name(h)
         return _scaling_result(alpha, limited_by, feasible == 1.0, overridden == 1.0, self._latched, min_sep,
                                v_approach, v_lim, robot_part, human_part, reason)
 
