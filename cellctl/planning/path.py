@@ -49,6 +49,13 @@ class PathPoint:
     s_dot_nom: float = 1.0
 
 
+def _path_point(s: float, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> PathPoint:
+    """A :class:`PathPoint` without the frozen-dataclass ``__init__`` (it is built every control cycle)."""
+    point = object.__new__(PathPoint)
+    point.__dict__.update(s=s, q_rad=q, dq_ds=dq, d2q_ds2=ddq, s_dot_nom=1.0)
+    return point
+
+
 class _Segment:
     """One straight rest-to-rest move from ``q0`` to ``q1``: a 1-DoF ruckig profile of the distance along it."""
 
@@ -182,7 +189,7 @@ class JointPath:
             return PathPoint(s_c, self.waypoints_rad[0].copy(), zero, zero.copy())
         k, t = self._locate(s_c)
         q, dq, ddq = self._segments[k].at(t)
-        return PathPoint(s_c, q, dq, ddq)
+        return _path_point(s_c, q, dq, ddq)
 
     def remaining_s(self, s: float) -> float:
         """Nominal (α = 1) duration from ``s`` to the end."""

@@ -161,13 +161,11 @@ def _plainly_valid(a: np.ndarray, b: np.ndarray, r: np.ndarray, v: np.ndarray | 
     detailed checks below pass; ``False`` sends the state through them for the exact reason.
     """
     points = np.concatenate((a, b))
-    lo, hi = points.min(axis=0), points.max(axis=0)  # NaN propagates
-    if not (math.isfinite(float(lo.min())) and math.isfinite(float(hi.max()))):  # not even in an infinite box
-        return False
+    lo, hi = points.min(axis=0).tolist(), points.max(axis=0).tolist()  # NaN propagates
     box_lo, box_hi = rules.workspace_min_m, rules.workspace_max_m
-    if not (box_lo[0] <= lo[0] and box_lo[1] <= lo[1] and box_lo[2] <= lo[2]
-            and hi[0] <= box_hi[0] and hi[1] <= box_hi[1] and hi[2] <= box_hi[2]):
-        return False
+    for i in range(3):  # inside the box and finite (an infinite box must not admit an infinite point)
+        if not (box_lo[i] <= lo[i] and hi[i] <= box_hi[i] and -math.inf < lo[i] and hi[i] < math.inf):
+            return False
     if not (0.0 <= float(r.min()) and float(r.max()) < math.inf):
         return False
     return v is None or math.isfinite(float(np.abs(v).max()))
