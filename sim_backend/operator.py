@@ -7,8 +7,10 @@ interpolated with a minimum-jerk blend, so positions and velocities are smooth a
 time always gives the same capsules. Time is an argument, never a clock: the in-process
 simulator passes virtual time, the publisher real time.
 
-- :func:`demo_scene`: the README's scene — the operator walks from a shelf to the table, into
-  the robot's path, reaches into the shared space, and walks out again (periodic).
+- :func:`demo_scene`: the README's scene on a fixed clock — the operator walks from a shelf to a
+  hand-over area, works there in the robot's path, steps back, comes back, walks away (periodic);
+  :class:`DemoStage` holds its places and :class:`LiveOperator` lets ``cellctl demo`` cue the
+  same moves live (the operator there answers the robot's prompts and steps back when asked).
 - :func:`random_scene`: seeded walks between the table and the shelves, with random reaches
   into the shared space.
 - :class:`OperatorSource`: the operator as a human-tracking source in the loop's own time.
@@ -259,30 +261,122 @@ SHELF_A = (2.6, -1.8)
 SHELF_B = (2.6, 1.8)
 
 
-def demo_scene(body: Body | None = None) -> ScriptedOperator:
-    """The README's scene, 30 s, repeating: shelf A → into the robot's path → reach → out → shelf B → A.
+@dataclass(frozen=True)
+class DemoStage:
+    """Where the demo's operator works, steps back to and fetches things from (floor plan, base frame, metres).
 
-    The robot's demo path sweeps its tool across the front of the table (x ≈ 0.55..0.8 m); the
-    operator stands at x = 1.2 m right in front of it and reaches to (0.8, 0, 0.05) m.
+    The operator works at the table edge in front of a hand-over area (``area_xy_m``), hands on the
+    table (at ``hands_x_m``) — where the robot comes to put its parts down. Stepping back moves
+    them ``step_back_m`` (dx, dy) away, diagonally back from the table: far enough that the robot's
+    sweep across the table front no longer has to slow for them. ``shelf_xy_m`` is where they
+    come from and go to.
+    """
+
+    area_xy_m: tuple[float, float] = (0.6, -0.45)
+    station_x_m: float = TABLE_FRONT_X_M
+    hands_x_m: float = 0.98
+    lean_m: float = 0.1
+    step_back_m: tuple[float, float] = (1.3, -0.6)
+    shelf_xy_m: tuple[float, float] = SHELF_A
+    walk_speed_m_s: float = 1.1  # mean speed of a walk (the min-jerk blend peaks at 1.875× this)
+    step_back_s: float = 2.4  # time to step back (a few quick steps, still facing the table)
+
+    def station(self) -> Pose:
+        return Pose(self.station_x_m, self.area_xy_m[1], yaw_rad=math.pi)
+
+    def working(self, body: Body | None = None) -> Pose:
+        """At the station, leaning over the table edge, both hands on the table in front of the area."""
+        body = body or Body()
+        y = self.area_xy_m[1]
+        pose = replace(self.station(), lean_m=self.lean_m)
+        pose = reach(pose, "left", (self.hands_x_m, y + 0.15, 0.06), body)
+        return reach(pose, "right", (self.hands_x_m, y - 0.15, 0.06), body)
+
+    def stepped_back(self) -> Pose:
+        dx, dy = self.step_back_m
+        return Pose(self.station_x_m + dx, self.area_xy_m[1] + dy, yaw_rad=math.pi)
+
+    def at_shelf(self) -> Pose:
+        """At the shelf, facing the table."""
+        return Pose(*self.shelf_xy_m).facing(self.station_x_m, self.area_xy_m[1])
+
+    def leaving(self) -> Pose:
+        """At the shelf, having walked there from the table (facing away from it)."""
+        shelf = self.at_shelf()
+        return replace(shelf, yaw_rad=shelf.yaw_rad + math.pi)
+
+    @classmethod
+    def for_area(cls, area_xyz_m: Sequence[float], **changes: Any) -> DemoStage:
+        return cls(area_xy_m=(float(area_xyz_m[0]), float(area_xyz_m[1])), **changes)
+
+
+def walk_time_s(a: Pose, b: Pose, speed_m_s: float) -> float:
+    """How long a person takes from pose ``a`` to ``b``: a posture change, or a walk at a mean speed."""
+    distance = math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
+    if distance < 0.05:
+        return 0.8
+    return 0.4 + 1.875 * distance / speed_m_s  # the min-jerk blend peaks at 1.875× the mean speed
+
+
+TURN_S = 0.5
+
+
+def walk_frames(t_s: float, start: Pose, goal: Pose, speed_m_s: float) -> list[Keyframe]:
+    """Keyframes after ``t_s`` of a walk: turn towards the goal (arms down), walk, arrive in the goal's pose."""
+    if math.hypot(goal.x_m - start.x_m, goal.y_m - start.y_m) < 0.05:
+        return [Keyframe(t_s + walk_time_s(start, goal, speed_m_s), goal)]
+    turned = start.rest().facing(goal.x_m, goal.y_m)
+    return [Keyframe(t_s + TURN_S, turned), Keyframe(t_s + TURN_S + walk_time_s(start, goal, speed_m_s), goal)]
+
+
+class LiveOperator(ScriptedOperator):
+    """A person whose plan changes while the scene runs: :meth:`go` and :meth:`walk` replace what is left of it.
+
+    The body starts from where it is at that moment (at rest: a min-jerk blend from there), so a
+    behaviour model or a demo director can send the person somewhere at any time.
+    """
+
+    def __init__(self, start: Pose, body: Body | None = None) -> None:
+        super().__init__([Keyframe(0.0, start)], body)
+
+    def go(self, t_s: float, pose: Pose, duration_s: float) -> float:
+        """From the pose at scene time ``t_s`` to ``pose`` in ``duration_s`` (no turn); returns the arrival time."""
+        end_s = t_s + max(float(duration_s), 0.05)
+        self.keyframes = [Keyframe(t_s, self.pose_at(t_s)), Keyframe(end_s, pose)]
+        return end_s
+
+    def walk(self, t_s: float, pose: Pose, speed_m_s: float) -> float:
+        """Turn towards ``pose`` and walk there at a mean speed; returns the arrival time."""
+        current = self.pose_at(t_s)
+        self.keyframes = [Keyframe(t_s, current), *walk_frames(t_s, current, pose, speed_m_s)]
+        return self.keyframes[-1].t_s
+
+    def goal(self) -> Pose:
+        return self.keyframes[-1].pose
+
+
+DEMO_PERIOD_S = 30.0
+
+
+def demo_scene(body: Body | None = None, stage: DemoStage | None = None) -> ScriptedOperator:
+    """The README's scene on a fixed clock, 30 s, repeating (``cellctl demo`` cues the same moves live).
+
+    From the shelf to the hand-over area on the right, working there in the robot's path (~4 s);
+    stepping back (~6 s, as if asked to) and staying back while the robot passes; back to work
+    (~14 s); walking away to the shelf (~24 s), and from there the scene starts over. The robot of
+    ``cellctl demo`` brings its parts to that area (``cellctl.demo``).
     """
     body = body or Body()
-    at_a = Pose(*SHELF_A).facing(*SHELF_B)
-    at_table = Pose(TABLE_FRONT_X_M, 0.0, yaw_rad=math.pi)
-    reaching = reach(replace(at_table, lean_m=0.15), "right", (0.80, 0.0, 0.05), body)
-    at_b = Pose(*SHELF_B).facing(*SHELF_A)
-    frames = [
-        Keyframe(0.0, at_a),
-        Keyframe(4.0, at_a.facing(TABLE_FRONT_X_M, 0.0)),
-        Keyframe(8.0, at_table),
-        Keyframe(9.5, at_table),
-        Keyframe(11.0, reaching),
-        Keyframe(13.0, reaching),
-        Keyframe(14.5, at_table),
-        Keyframe(15.0, at_table.facing(*SHELF_B)),
-        Keyframe(19.0, at_b),
-        Keyframe(25.0, at_b.facing(*SHELF_A)),
-    ]
-    return ScriptedOperator(frames, body, period_s=30.0)
+    stage = stage or DemoStage()
+    shelf, working, back = stage.at_shelf(), stage.working(body), stage.stepped_back()
+    v = stage.walk_speed_m_s
+    frames = [Keyframe(0.0, shelf), Keyframe(0.5, shelf), *walk_frames(0.5, shelf, working, v)]
+    frames += [Keyframe(6.0, working), Keyframe(6.0 + stage.step_back_s, back), Keyframe(14.0, back),
+               Keyframe(14.0 + walk_time_s(back, working, v), working), Keyframe(24.0, working)]
+    frames += walk_frames(24.0, working, stage.leaving(), v)  # then turns round at the shelf (the period's wrap)
+    if frames[-1].t_s > DEMO_PERIOD_S - 1.0:
+        raise ValueError("the demo stage's walks do not fit into the scene's period")
+    return ScriptedOperator(frames, body, period_s=DEMO_PERIOD_S)
 
 
 @dataclass(frozen=True)
