@@ -53,6 +53,8 @@ def test_the_loop_process_moves_the_arm_reports_telemetry_and_shuts_down():
         assert _wait(lambda: (reader.latest() or {}).get("state") == "moving", 60)
         done = []
         assert _wait(lambda: done.extend(e for e in proc.poll_events() if "done" in e.text) or done, 90)
+        # The "done" event is sent in the tick that goes idle; its telemetry row follows with the next push.
+        assert _wait(lambda: (reader.latest() or {}).get("state") == "idle", 10)
         summary = reader.summary()
         assert summary["loop_status"] == "ready" and summary["ticks"] > 100
         assert summary["latest"]["state"] == "idle"
