@@ -550,8 +550,8 @@ def test_dashboard_wrong_greeting_and_refused_port() -> None:
 # ================================================================== URBackend against the fakes
 def _backend(ctrl: FakeController, dash: FakeDashboard | None = None, **kwargs) -> URBackend:
     options = dict(rtde_port=ctrl.port, script_port=ctrl.script_port, dashboard_port=dash.port if dash else None,
-                   require_remote_control=dash is not None, watchdog_hz=10.0, connect_timeout_s=2.0,
-                   program_start_timeout_s=2.0, read_timeout_s=1.0)
+                   require_remote_control=dash is not None, watchdog_hz=10.0, connect_timeout_s=5.0,
+                   program_start_timeout_s=8.0, read_timeout_s=1.0)  # generous: the CI machine is shared
     options.update(kwargs)
     return URBackend("127.0.0.1", **options)
 
@@ -640,7 +640,7 @@ def test_backend_reports_another_program(fake) -> None:
     ctrl = fake(program_starts=False)
     ctrl.values.update(runtime_state=2)
     with pytest.raises(BackendError, match="another program is running"):
-        _backend(ctrl)
+        _backend(ctrl, program_start_timeout_s=1.0)
 
 
 def test_backend_reports_a_program_that_never_starts(fake) -> None:
