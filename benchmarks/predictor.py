@@ -15,8 +15,10 @@ per re-check) and, separately, to the end of the path or the horizon. Methods:
 
 - ``straightforward``: ``SafetyScaler.scale`` (forward kinematics inside) on every step, no table;
 - ``table``: the per-trajectory table, exact cutoffs (free cruise, free steps, fixed points);
-- ``table+coarse``: the default, with coarse steps (``predictor.coarse_step_s``) while the SSM bound
-  holds α below ``predictor.coarse_alpha``.
+- ``table+coarse``: the Python pass's default, with coarse steps (``predictor.coarse_step_s``) while the
+  SSM bound holds α below ``predictor.coarse_alpha``;
+- ``compiled``: the default (``predictor.engine = "compiled"``): the straightforward forecast (every step,
+  exact, no skips) as one numba loop calling the scaler's own compiled kernel.
 
 Times are wall-clock medians over ``--repeat`` runs on whatever machine runs this (say which and how
 loaded when you quote them); "first" includes filling the table, later re-checks reuse it.
@@ -105,8 +107,9 @@ def bench_forecasts(repeat: int, steps: tuple[float, ...]) -> list[dict]:
             path = JointPath.from_waypoints(np.array(WAYPOINTS), model.limits)
             fc = Forecaster(model, config)
             hf = forecast_human(human, HumanModelParams.from_config(config))
-            for method, kwargs in (("straightforward", {"cutoff": False, "coarse": False}),
-                                   ("table", {"coarse": False}), ("table+coarse", {})):
+            for method, kwargs in (("straightforward", {"cutoff": False, "coarse": False, "engine": "python"}),
+                                   ("table", {"coarse": False, "engine": "python"}),
+                                   ("table+coarse", {"engine": "python"}), ("compiled", {"engine": "compiled"})):
                 if method == "straightforward" and step < 0.002 - 1e-12:
                     continue
                 firsts, walls, result = [], [], None
@@ -115,7 +118,7 @@ def bench_forecasts(repeat: int, steps: tuple[float, ...]) -> list[dict]:
                     t0 = time.perf_counter()
                     result = fc.run(table, 0.0, np.zeros(6), hf, **kwargs)
                     firsts.append(time.perf_counter() - t0)
-                    if method != "straightforward":
+                    if method not in ("straightforward", "compiled"):
                         t0 = time.perf_counter()
                         result = fc.run(table, 0.0, np.zeros(6), hf, **kwargs)  # a re-check: the table is filled
                         walls.append(time.perf_counter() - t0)
@@ -293,9 +296,13 @@ def main(argv: list[str] | None = None) -> int:
         base = [r for r in rows if r["person"] == person and r["method"] == "straightforward" and r["t_sim_ms"] == 2]
         best = [r for r in rows if r["person"] == person and r["method"] == "table+coarse" and r["t_sim_ms"] == 2]
         table = [r for r in rows if r["person"] == person and r["method"] == "table" and r["t_sim_ms"] == 2]
+        comp = [r for r in rows if r["person"] == person and r["method"] == "compiled" and r["t_sim_ms"] == 2]
         if base and best and table:
             print(f"  {person}: table gains {base[0]['recheck_ms'] / table[0]['recheck_ms']:.1f}× (exact), "
                   f"table+coarse {base[0]['recheck_ms'] / best[0]['recheck_ms']:.1f}× over the straightforward step")
+        if base and comp:
+            print(f"  {person}: the compiled loop (every step, exact) gains "
+                  f"{base[0]['recheck_ms'] / comp[0]['recheck_ms']:.1f}× over the Python straightforward step")
     if args.models:
         print("\nperson models on the simulated operator, 20 Hz samples (the snapshot rate) with 2 cm tracker noise "
               "(error of the predicted capsule end points):")

@@ -174,6 +174,8 @@ class PredictorConfig:
     coarse_step_s: float = _f(0.02, "step while the SSM bound holds the virtual robot below coarse_alpha; 0: off",
                               lo=0.0, hi=0.2)
     coarse_alpha: float = _f(0.9, "α below which an SSM-limited virtual robot takes coarse steps", lo=0.0, hi=1.0)
+    engine: str = _f("compiled", "compiled: every step exact in one numba loop (the scaler's kernel); python: the "
+                     "Python pass with cutoff/coarse (also used to record a timeline)", choices=("compiled", "python"))
     wait_motion_m: float = _f(0.15, "predicted motion before the slowdown above which the advice is 'wait'",
                               lo=0.0, hi=5.0)
     area_radius_m: float = _f(0.45, "a conflict farther than this (xy) from every named area names none",

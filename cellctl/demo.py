@@ -3,13 +3,13 @@
     cellctl demo                     # 60 s, web API on voice.port (default 8080)
     cellctl demo --duration 30 --trace demo.npz && cellctl audit demo.npz
 
-The story (about 30 s, then it starts over). The robot fetches a kit — a part from ``bin_c``
-behind it and one from ``bin_a`` beside it — and brings it to the ``right`` hand-over area, where
-the operator works: one trajectory of ~6.4 s at full speed (:func:`demo_route`). The operator
-walks from the shelf to that area before the robot sets off.
+The story (about 30 s, then it starts over). The robot fetches a kit — a part from ``bin_b`` on
+its right, one from ``bin_c`` behind it on the left (the arm swings round its back) — and brings it
+to the ``left`` hand-over area, where the operator works: one trajectory of 7.1 s at full speed
+(:func:`demo_route`). The operator walks from the shelf to that area before the robot sets off.
 
 1. *Pass 1 — the operator makes room.* As the robot sets off, the predictor (its default
-   settings) rolls the trajectory forward and sees the robot forced to slow down ~4 s ahead, where
+   settings) rolls the trajectory forward and sees the robot forced to slow down 5.5 s ahead, where
    the operator stands: ``PREDICTOR WARNING ...`` in the output, ``predictor.last_warning`` in
    ``/v1/status``, a robot prompt ("... can you step back?") in the voice API. The simulated
    operator hears it like an operator tool would (``GET /v1/events`` with its token), answers
@@ -58,9 +58,14 @@ from cellctl.run import EXIT_START_FAILED, Cell, Cycler, RunOptions, run_cell
 
 log = logging.getLogger("cellctl.demo")
 
-DEMO_AREA = "right"  # the hand-over area the robot brings the kit to (task.areas)
-DEMO_BINS = ("bin_c", "bin_a")  # the bins it picks from, in order (task.bins)
+DEMO_AREA = "left"  # the hand-over area the robot brings the kit to (task.areas)
+DEMO_BINS = ("bin_b", "bin_c")  # the bins it picks from, in order (task.bins)
 MOODS = ("comply", "stay")  # pass 1, 2, 3, ...: the operator makes room, stays, makes room, ...
+_MOOD_TEXT = {"comply": "asked to move, they will step back", "stay": "asked to move, they will say no: busy"}
+
+
+def _mood(pass_number: int) -> str:
+    return MOODS[(pass_number - 1) % len(MOODS)]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -160,8 +165,11 @@ def demo_route(config: CellConfig, model: Any = None, area: str = DEMO_AREA,
         q = poses.above(name) if kind == "above" else poses.at(name)
         fetch.append(_nearest_turn(q, fetch[-1] if fetch else park, model.limits))
     back = [_nearest_turn(poses.above(area), fetch[-1], model.limits), park]
-    as_tuple = lambda q: tuple(float(v) for v in q)  # noqa: E731
-    return DemoRoute(area, tuple(bins), as_tuple(park), tuple(map(as_tuple, fetch)), tuple(map(as_tuple, back)))
+    return DemoRoute(area, tuple(bins), _floats(park), tuple(map(_floats, fetch)), tuple(map(_floats, back)))
+
+
+def _floats(q_rad: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(v) for v in q_rad)
 
 
 def _nearest_turn(q_rad: np.ndarray, previous_rad: np.ndarray, limits: Any) -> np.ndarray:
@@ -178,8 +186,9 @@ class DemoTiming:
     """The demo's pacing (seconds)."""
 
     reaction_s: float = 1.2  # the operator: from hearing a prompt to answering it (and moving)
-    settle_s: float = 0.8  # the operator stands at the area this long before the robot sets off
-    hold_s: float = 2.0  # pass 2: the operator walks away once the robot has been held this long
+    settle_s: float = 0.5  # the operator stands at the area this long before the robot sets off
+    hold_s: float = 1.5  # pass 2: the operator walks away once the robot has been held this long
+    walk_back_s: float = 0.4  # the operator walks back to the area this long after the robot has left it
     held_alpha: float = 0.1  # "held": moving, with α below this
     cue_timeout_s: float = 15.0  # an operator cue without an answer: go on anyway
     leg_timeout_s: float = 40.0  # a fetch without an end: the operator walks away anyway
@@ -217,9 +226,9 @@ class DemoDirector(Cycler):
     """
 
     def __init__(self, loop: Any, route: DemoRoute, actor: Any = None, timing: DemoTiming | None = None,
-                 say: Any = print, limits: Any = None, retry_s: float = 2.0) -> None:  # fmt: skip
+                 say: Any = print, limits: Any = None, retry_s: float = 2.0, clock: Any = time.monotonic) -> None:
         super().__init__(loop, (route.park_rad,), retry_s=retry_s)
-        self.route, self.actor, self.timing, self.say = route, actor, timing or DemoTiming(), say
+        self.route, self.actor, self.timing, self.say, self.clock = route, actor, timing or DemoTiming(), say, clock
         self.nominal_s = route.nominal_s(limits) if limits is not None else (math.nan, math.nan)
         self.passes: list[PassRecord] = []
         self.phase = "cue" if actor is not None else "fetch"
@@ -230,6 +239,7 @@ class DemoDirector(Cycler):
         self._leg_started_at: float | None = None
         self._leg_sent_at: float | None = None
         self._held_since: float | None = None
+        self._next_cued = False  # the operator has been sent to the area for the next pass
         self._new_pass()
 
     # -- the supervisor's calls --------------------------------------------------------------
@@ -237,13 +247,10 @@ class DemoDirector(Cycler):
         self._read_actor()
         if not self.enabled or row is None:
             return
-        now = time.monotonic()
+        now = self.clock()
         if self.phase == "cue":
-            self._cue(("station", self.current.mood))
-            self.phase, self._ready_at, self._cued_at = "walking", None, now
-            where = "to" if self.current.number == 1 else "back to"
-            self.say(f"DEMO pass {self.current.number}: the operator walks {where} the {self.route.area} area "
-                     f"and works there, in the robot's way ({self._mood_text()})")  # fmt: skip
+            self._cue_station(self.current, now)
+            self.phase = "walking"
         elif self.phase == "walking":
             if self._ready_at is not None and now >= self._ready_at + self.timing.settle_s:
                 self.phase = "fetch"
@@ -251,6 +258,14 @@ class DemoDirector(Cycler):
                 self.phase = "fetch"  # the operator never said when they would be there
         elif self.phase in ("fetch", "return"):
             self._run_leg(row, now)
+
+    def _cue_station(self, record: PassRecord, now: float) -> None:
+        """Send the operator to the area for ``record``'s pass (with that pass's mood)."""
+        self._cue(("station", record.mood))
+        self._ready_at, self._cued_at, self._next_cued = None, now, True
+        where = "to" if record.number == 1 else "back to"
+        self.say(f"DEMO pass {record.number}: the operator walks {where} the {self.route.area} area and works "
+                 f"there, in the robot's way ({_MOOD_TEXT.get(record.mood, record.mood)})")  # fmt: skip
 
     def on_event(self, event: Any) -> None:
         kind, data = event.kind, event.data
@@ -262,17 +277,23 @@ class DemoDirector(Cycler):
         if kind != "state" or self._leg is None:
             return
         previous = data.get("previous")
+        if not self.enabled:
+            return  # the run is stopping the robot: what follows is not the demo's
         if event.state == "moving" and previous == "idle" and not self._leg_started:
             self._leg_started = True
-            self._leg_started_at = event.stamp_s
+            self._leg_started_at = self.clock()
             if self._leg == "fetch":
                 self.current.fetch_trajectory = data.get("trajectory_id")
                 self.current.fetch_start_s = event.stamp_s
                 self.say(f"DEMO pass {self.current.number}: the robot sets off to fetch parts from "
                          f"{' and '.join(self.route.bins)} for the {self.route.area} area (trajectory "
                          f"{data.get('trajectory_id')}, {self.nominal_s[0]:.1f} s at full speed)")  # fmt: skip
-        elif event.state == "idle" and previous in ("moving", "stopping") and self._leg_started:
-            self._leg_over(event.stamp_s)
+        elif event.state == "idle" and previous == "moving" and self._leg_started:
+            self._leg_over(event.stamp_s)  # "trajectory N done"
+        elif event.state in ("idle", "stopping") and self._leg_started:
+            self.enabled = False  # a stop from outside the demo (REST, voice, gesture): it stays stopped
+            self.say(f"DEMO: the robot was stopped ({event.text}); the demo sends no more motions "
+                     "(Ctrl-C ends it)")  # fmt: skip
 
     # -- legs ----------------------------------------------------------------------------------
     def _run_leg(self, row: dict[str, Any], now: float) -> None:
@@ -285,8 +306,12 @@ class DemoDirector(Cycler):
                 self._leg_sent_at = now
                 self.legs_sent += 1
             return
-        if self._leg == "fetch" and self.actor is not None and self.current.left_after_hold_s is None:
+        if self.actor is None:
+            return
+        if self._leg == "fetch" and self.current.left_after_hold_s is None:
             self._watch_hold(row, now)
+        elif self._leg == "return" and not self._next_cued and now - self._leg_started_at >= self.timing.walk_back_s:
+            self._cue_station(PassRecord(self.current.number + 1, _mood(self.current.number + 1)), now)
 
     def _watch_hold(self, row: dict[str, Any], now: float) -> None:
         """Pass 2: once the robot has been held for ``hold_s``, the operator finishes and walks away."""
@@ -305,10 +330,13 @@ class DemoDirector(Cycler):
         leg, self._leg = self._leg, None
         if leg == "fetch":
             self.current.fetch_end_s = stamp_s
-            self.phase = "return"
+            self.phase, self._next_cued = "return", False
             return
         self._new_pass()
-        self.phase = "cue" if self.actor is not None else "fetch"
+        if self.actor is None:
+            self.phase = "fetch"
+        else:
+            self.phase = "walking" if self._next_cued else "cue"
 
     # -- the operator ------------------------------------------------------------------------
     def _cue(self, message: tuple) -> None:
@@ -358,18 +386,13 @@ class DemoDirector(Cycler):
 
     def _new_pass(self) -> None:
         number = len(self.passes) + 1
-        self.passes.append(PassRecord(number, MOODS[(number - 1) % len(MOODS)] if self.actor is not None else "-"))
+        self.passes.append(PassRecord(number, _mood(number) if self.actor is not None else "-"))
 
     def _pass_of(self, trajectory_id: Any) -> PassRecord | None:
         for record in reversed(self.passes):
             if trajectory_id is not None and record.fetch_trajectory == trajectory_id:
                 return record
         return None
-
-    def _mood_text(self) -> str:
-        if self.current.mood == "comply":
-            return "asked to move, they will step back"
-        return "asked to move, they will say no: they are busy"
 
     def summary_lines(self, stats: Any = None) -> list[str]:
         """One line per pass that set off: the warning, the operator's answer, what the robot did."""
@@ -404,12 +427,16 @@ class DemoDirector(Cycler):
             parts.append("operator did not answer")
         slowed = stats.slowed_at_s.get(record.fetch_trajectory) if stats is not None else None
         warned_s = stats.warned_at_s.get(record.fetch_trajectory) if stats is not None else None
-        if slowed is None:
-            parts.append(f"robot did not slow down for the operator (α ≥ {getattr(stats, 'slowed_alpha', 0.9):g})")
-        elif warned_s is not None and warned_s <= slowed:
+        if stats is None:
+            pass
+        elif slowed is None:
+            parts.append(f"robot did not slow down for the operator (α ≥ {stats.slowed_alpha:g})")
+        elif warned_s is None:
+            parts.append("robot slowed down for the operator without a warning")
+        elif warned_s <= slowed:
             parts.append(f"robot slowed down {slowed - warned_s:.2f} s after the warning (the lead)")
         else:
-            parts.append("robot slowed down before any warning")
+            parts.append(f"robot slowed down {warned_s - slowed:.2f} s before the warning came")
         if record.left_after_hold_s is not None:
             parts.append(f"held {record.left_after_hold_s:.1f} s, resumed when the operator walked away")
         if record.fetch_end_s is not None and record.fetch_start_s is not None:

@@ -272,13 +272,13 @@ class DemoStage:
     come from and go to.
     """
 
-    area_xy_m: tuple[float, float] = (0.6, -0.45)
+    area_xy_m: tuple[float, float] = (0.6, 0.45)  # task.areas "left" of the default config
     station_x_m: float = TABLE_FRONT_X_M
     hands_x_m: float = 0.98
     lean_m: float = 0.1
-    step_back_m: tuple[float, float] = (1.3, -0.6)
-    shelf_xy_m: tuple[float, float] = SHELF_A
-    walk_speed_m_s: float = 1.1  # mean speed of a walk (the min-jerk blend peaks at 1.875× this)
+    step_back_m: tuple[float, float] = (1.3, 0.6)
+    shelf_xy_m: tuple[float, float] = SHELF_B
+    walk_speed_m_s: float = 1.25  # walking speed (the peak of a walk's min-jerk blend)
     step_back_s: float = 2.4  # time to step back (a few quick steps, still facing the table)
 
     def station(self) -> Pose:
@@ -307,18 +307,26 @@ class DemoStage:
 
     @classmethod
     def for_area(cls, area_xyz_m: Sequence[float], **changes: Any) -> DemoStage:
-        return cls(area_xy_m=(float(area_xyz_m[0]), float(area_xyz_m[1])), **changes)
+        """The stage for a hand-over area: stepping back and the shelf on the area's side of the table."""
+        x, y = float(area_xyz_m[0]), float(area_xyz_m[1])
+        side = 1.0 if y >= 0.0 else -1.0
+        dx, dy = cls.step_back_m
+        values = {"area_xy_m": (x, y), "step_back_m": (dx, side * abs(dy)),
+                  "shelf_xy_m": SHELF_B if side > 0 else SHELF_A}  # fmt: skip
+        return cls(**{**values, **changes})
 
 
 def walk_time_s(a: Pose, b: Pose, speed_m_s: float) -> float:
-    """How long a person takes from pose ``a`` to ``b``: a posture change, or a walk at a mean speed."""
+    """How long a person takes from pose ``a`` to ``b``: a posture change, or a walk peaking at ``speed_m_s``."""
     distance = math.hypot(b.x_m - a.x_m, b.y_m - a.y_m)
     if distance < 0.05:
         return 0.8
-    return 0.4 + 1.875 * distance / speed_m_s  # the min-jerk blend peaks at 1.875× the mean speed
+    return 0.4 + 1.875 * distance / speed_m_s  # a min-jerk blend peaks at 1.875× its mean speed
 
 
-TURN_S = 0.5
+def turn_time_s(a: Pose, b: Pose) -> float:
+    """How long turning on the spot from ``a``'s heading to ``b``'s takes (about 150°/s, at least 0.3 s)."""
+    return 0.3 + 0.4 * abs(_wrap(b.yaw_rad - a.yaw_rad))
 
 
 def walk_frames(t_s: float, start: Pose, goal: Pose, speed_m_s: float) -> list[Keyframe]:
@@ -326,7 +334,8 @@ def walk_frames(t_s: float, start: Pose, goal: Pose, speed_m_s: float) -> list[K
     if math.hypot(goal.x_m - start.x_m, goal.y_m - start.y_m) < 0.05:
         return [Keyframe(t_s + walk_time_s(start, goal, speed_m_s), goal)]
     turned = start.rest().facing(goal.x_m, goal.y_m)
-    return [Keyframe(t_s + TURN_S, turned), Keyframe(t_s + TURN_S + walk_time_s(start, goal, speed_m_s), goal)]
+    t_turned = t_s + turn_time_s(start, turned)
+    return [Keyframe(t_turned, turned), Keyframe(t_turned + walk_time_s(start, goal, speed_m_s), goal)]
 
 
 class LiveOperator(ScriptedOperator):
@@ -361,7 +370,7 @@ DEMO_PERIOD_S = 30.0
 def demo_scene(body: Body | None = None, stage: DemoStage | None = None) -> ScriptedOperator:
     """The README's scene on a fixed clock, 30 s, repeating (``cellctl demo`` cues the same moves live).
 
-    From the shelf to the hand-over area on the right, working there in the robot's path (~4 s);
+    From the shelf to the hand-over area on the left, working there in the robot's path (~5 s);
     stepping back (~6 s, as if asked to) and staying back while the robot passes; back to work
     (~14 s); walking away to the shelf (~24 s), and from there the scene starts over. The robot of
     ``cellctl demo`` brings its parts to that area (``cellctl.demo``).

@@ -45,6 +45,13 @@ is measured in the tests and ``benchmarks/predictor.py``.
 
 ``cutoff = false`` evaluates every step (the straightforward forecast, kept for validation and
 for the benchmark's comparison).
+
+Engines (``predictor.engine``): ``"compiled"`` (the default) runs the straightforward forecast — every
+``t_sim`` step, no skips, no coarse steps, so nothing approximated — as one numba loop
+(:mod:`cellctl.predictor.compiled`) on the scaler's own compiled kernels, latch and fallback policy;
+it gives this module's straightforward numbers (tested) about 15× faster, and faster than the Python
+pass with every skip. A pass that records a timeline, a numpy scaler, or a case the loop cannot
+reproduce runs the Python pass below, the reference.
 """
 
 from __future__ import annotations
@@ -63,6 +70,7 @@ from cellctl.predictor.trigger import TriggerRule
 from cellctl.safety import HumanRules, HumanState, SafetyScaler, SsmParams
 
 STATUSES = ("warn", "deferred", "completed", "horizon")
+ENGINES = ("python", "compiled")
 _END_EPS_S = 1e-9
 CRUISE_TOL = 1e-9  # α within this of 1 counts as 1 (the acceleration rows at the plan's own limit round)
 DIP_TOL = 1e-6  # α below 1 − this counts as slowed at all
@@ -169,22 +177,90 @@ class Forecaster:
         self.cert_scaler._robot_names = tuple(model.capsule_names) * CERT_MAX_STEPS
         self._cert_kin = model.workspace()
         self.certify = _certificates_pay(model, self.scaler, self._cert_kin)
+        self.engine = str(p.engine)
+        if self.engine == "compiled":
+            _warm_compiled(self.scaler)
         self.coarse_scaler = None
         if self.coarse_dt:
             coarse_params = dataclasses.replace(params, t_ctrl_s=self.coarse_dt)
             self.coarse_scaler = SafetyScaler(model, coarse_params, HumanRules.from_config(config.human),
                                              solver or config.ssm.solver)
 
+    def _run_compiled(self, table: PathTable, s0, qd0_rad_s, human: HumanForecast, run_to_end: bool):
+        """The compiled straightforward pass, or ``None`` where it cannot reproduce the Python one."""
+        try:
+            from cellctl.predictor import compiled as C
+        except ImportError:  # numba missing: the Python pass
+            return None
+        if not C.CompiledPass.available(self.scaler):
+            return None
+        cp = table.__dict__.get("_compiled_pass")
+        if cp is None:
+            cp = C.CompiledPass(self.scaler, table)
+            table.__dict__["_compiled_pass"] = cp
+        s_end = table.s_end
+        s0 = min(max(float(s0), 0.0), s_end)
+        qd0 = np.asarray(qd0_rad_s, dtype=float).reshape(6)
+        t_start = time.perf_counter()
+        got = cp.run(s0, qd0, human, self.dt, self.horizon_s, s_end, self.rule, self.slowdown_alpha, DIP_TOL,
+                     _END_EPS_S, STAMP_S, run_to_end)
+        if got is None:
+            return None
+        r, _ = got
+        self.scaler.reset()  # as the Python pass leaves it: the next pass starts unlatched either way
+        t_rem = s_end - s0
+        status = ("completed", "horizon", "warn")[int(r[C.R_STATUS])]
+        fired_at = float(r[C.R_FIRED]) if status == "warn" else None
+        slowdown = self._slowdown(r, C.R_SLOW_T, human) or self._slowdown(r, C.R_DIP_T, human)
+        if status == "warn":
+            lead = slowdown.t_virt_s if slowdown is not None else fired_at
+            status = "warn" if self.rule.lead_ok(lead) else "deferred"
+        steps = int(r[C.R_STEPS])
+        return ForecastResult(
+            status=status, t_rem_s=t_rem, t_virt_s=float(r[C.R_T]), delay_s=float(r[C.R_DELAY]),
+            threshold_s=self.rule.loss_threshold_s(t_rem), s0=s0, s_final=float(r[C.R_S]),
+            min_alpha=float(r[C.R_MIN_ALPHA]), min_separation_m=float(r[C.R_MIN_SEP]), slowdown=slowdown,
+            human_model=human.name, steps_evaluated=steps, steps_free=0, steps_skipped=0,
+            wall_s=time.perf_counter() - t_start, fired_at_s=fired_at,
+            extra={"table_points": table.points_evaluated, "cutoff": False, "t_sim_s": self.dt, "coarse_step_s": 0.0,
+                   "engine": "compiled"},
+        )  # fmt: skip
+
+    def _slowdown(self, r: np.ndarray, base: int, human: HumanForecast) -> Slowdown | None:
+        """The slowdown (or first dip) the compiled pass recorded at ``r[base:base + 4]`` (t, s, α, pair)."""
+        pair = int(r[base + 3])
+        if pair == -2:
+            return None
+        t = float(r[base])
+        state = human.at(t)[0]
+        robot_part = human_part = ""
+        if pair >= 0:
+            r_idx, h_idx = divmod(pair, max(state.n_parts, 1))
+            robot_part, human_part = self.scaler._robot_part(r_idx), state.part_name(h_idx)
+        return Slowdown(t, float(r[base + 1]), float(r[base + 2]), robot_part, human_part, state)
+
     def table(self, path) -> PathTable:
         """The per-trajectory table (filled lazily as forecasts need it)."""
         return PathTable(path, self.model, self.model.limits, self.params, self.grid_step_s)
 
     def run(self, table: PathTable, s0: float, qd0_rad_s, human: HumanForecast, *, record: bool = False,
-            run_to_end: bool = False, cutoff: bool | None = None, coarse: bool = True) -> ForecastResult:
+            run_to_end: bool = False, cutoff: bool | None = None, coarse: bool = True,
+            engine: str | None = None) -> ForecastResult:
         """One pass from ``(s0, q̇0)``; ``run_to_end`` keeps rolling after the rule fired (for the timeline).
 
         ``cutoff`` overrides ``predictor.cutoff``; ``coarse = False`` turns the coarse steps off.
+        ``engine`` overrides ``predictor.engine``: ``"compiled"`` runs the straightforward forecast (every
+        step, no skips, no coarse steps: exact) as one compiled loop (:mod:`cellctl.predictor.compiled`)
+        where the scaler's compiled engine allows it and no timeline is recorded, else the Python pass;
+        ``"python"`` always the Python pass (with ``cutoff``/``coarse``).
         """
+        engine = self.engine if engine is None else engine
+        if engine not in ENGINES:
+            raise ValueError(f"predictor.engine: unknown engine {engine!r} (one of {', '.join(ENGINES)})")
+        if engine == "compiled" and not record:
+            result = self._run_compiled(table, s0, qd0_rad_s, human, run_to_end)
+            if result is not None:
+                return result
         return _Pass(self, table, s0, qd0_rad_s, human, record, run_to_end,
                      self.cutoff if cutoff is None else cutoff, coarse and self.coarse_scaler is not None).run()
 
@@ -437,6 +513,16 @@ class _Pass:
         slowdown = self.slowdown or self.first_dip
         lead = slowdown.t_virt_s if slowdown is not None else t
         return "warn" if self.fc.rule.lead_ok(lead) else "deferred"
+
+
+def _warm_compiled(scaler: SafetyScaler) -> None:
+    """Load the compiled forecast loop now (not in the first forecast); nothing if it cannot run."""
+    try:
+        from cellctl.predictor import compiled
+    except ImportError:
+        return
+    if compiled.CompiledPass.available(scaler):
+        compiled.warm_up(scaler._k_model)
 
 
 def _certificates_pay(model, scaler: SafetyScaler, kin) -> bool:

@@ -507,3 +507,61 @@ def evaluate(use_fk, x, model, caps, human, has_v, latched, out):
             out[O_REASON] = REASON_NAN
             return
     decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latched, out)
+
+
+# ---------------------------------------------------------------------------------- allocation-free entry (predictor)
+@njit(cache=True)
+def unpack_model(model, body, a_local, b_local, radius, inv_len_sq):
+    """The capsule rows of ``model`` (:func:`model_vector`) into per-capsule arrays (R,), (R, 3), as
+    :func:`evaluate` unpacks them on every call; for :func:`evaluate_fk_into`, which takes them unpacked."""
+    n_r = (model.shape[0] - M_CAPS) // N_CAP_COLS
+    table = model[M_CAPS:M_CAPS + n_r * N_CAP_COLS].reshape((n_r, N_CAP_COLS))
+    for r in range(n_r):
+        body[r] = int(table[r, MC_BODY])
+        for c in range(3):
+            a_local[r, c] = table[r, MC_A + c]
+            b_local[r, c] = table[r, MC_B + c]
+        radius[r] = table[r, MC_R]
+        inv_len_sq[r] = table[r, MC_INV]
+
+
+@njit(cache=True)
+def evaluate_fk_into(x, model, body, a_local, b_local, radius, inv_len_sq, a, b, vo, w, human, has_v, latched,
+                     sep, gap, lam, approach, v_lim, out):
+    """:func:`evaluate` with ``use_fk = True``, step for step (the same checks in the same order, the same
+    :func:`fk_capsules`, :func:`pair_rows` and :func:`decide`), writing into caller-owned work arrays
+    instead of allocating them: for a compiled caller that evaluates many steps (the predictor's forecast
+    loop). ``body``…``inv_len_sq`` from :func:`unpack_model`; ``a``, ``b``, ``vo``, ``w`` (R, 3) and
+    ``sep``…``v_lim`` (R·H,) are scratch. Cross-checked against :func:`evaluate` in the predictor's tests."""
+    out[O_LATCHED] = 1.0 if latched else 0.0
+    s_q = 0.0
+    for j in range(6):
+        s_q += x[j]
+    if not math.isfinite(s_q):
+        out[O_KIND] = KIND_SOLVER_ERROR
+        out[O_REASON] = REASON_BAD_Q
+        return
+    s_v = 0.0
+    for j in range(6, 18):
+        s_v += x[j] * x[j]
+    if not math.isfinite(s_v):
+        out[O_KIND] = KIND_SOLVER_ERROR
+        out[O_REASON] = REASON_BAD_QD
+        return
+    q = x[0:6]
+    qd = x[6:12]
+    d = x[12:18]
+    prm = model[M_PRM:M_PRM + N_PARAMS]
+    qd_max = model[M_QD_MAX:M_QD_MAX + 6]
+    qdd_dt = model[M_QDD_DT:M_QDD_DT + 6]
+    jp_rot = model[M_JP_ROT:M_JP_ROT + 54].reshape((6, 3, 3))
+    jp_pos = model[M_JP_POS:M_JP_POS + 18].reshape((6, 3))
+    fk_capsules(q, d, jp_rot, jp_pos, body, a_local, b_local, a, b, vo, w)
+    n_pairs = a.shape[0] * human.shape[0]
+    if n_pairs > 0:
+        dot = pair_rows(a, b, radius, inv_len_sq, vo, w, human, has_v, prm, sep, gap, lam, approach, v_lim)
+        if math.isnan(dot):  # v_lim is never NaN
+            out[O_KIND] = KIND_SOLVER_ERROR
+            out[O_REASON] = REASON_NAN
+            return
+    decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latched, out)

@@ -284,41 +284,63 @@ def test_killed_loop_process_the_watchdog_stops_the_simulated_arm(runs, tmp_path
     assert "cell shut down because the control loop died" in out
 
 
-def test_demo_runs_the_simulated_cell_end_to_end(runs, tmp_path):
+def test_demo_warns_seconds_ahead_and_the_operator_answers_over_rest(runs, tmp_path):
+    """The README's main job, its first pass (12 s): the operator works at the hand-over area, the robot sets
+    off, the predictor (default settings) warns seconds before the slowdown would start (output, /v1/status,
+    a prompt), the simulated operator answers it over REST; the trace passes the audit."""
     trace = tmp_path / "demo.npz"
-    run = runs("demo", "--duration", "4", "--port", "0", "--status-interval", "0.5", "--trace", str(trace),
+    run = runs("demo", "--duration", "12", "--port", "0", "--status-interval", "0.5", "--trace", str(trace),
                env={"CELLCTL_TOKENS": ""})  # fmt: skip
     token = run.wait_for(r"web API token for this demo \(viewer, operator\): (\S+)").group(1)
     url = run.web_url()
-    body = httpx.get(f"{url}/v1/status", headers={"Authorization": f"Bearer {token}"}, timeout=10).json()
+    headers = {"Authorization": f"Bearer {token}"}
+    body = httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()
     assert body["cell"]["robot"]["backend"] == "ur" and body["cell"]["safety"]["human"]["source"] == "udp"
-    run.wait_for(r"\]\s+moving\s")
+    warned = run.wait_for(r"PREDICTOR WARNING \(trajectory (\d+)\): .+\(slowdown in ([\d.]+) s", timeout_s=60.0)
+    trajectory, slowdown_in_s = int(warned.group(1)), float(warned.group(2))
+    assert slowdown_in_s >= 1.0, run.output  # early enough for a person to react (the scene gives ~5 s)
+    deadline = time.monotonic() + 20.0
+    while (warning := httpx.get(f"{url}/v1/status", headers=headers, timeout=10).json()["cell"]["predictor"]
+           ["last_warning"]) is None:  # fmt: skip
+        assert time.monotonic() < deadline, "the warning never reached /v1/status"
+        time.sleep(0.2)
+    assert warning["trajectory_id"] == trajectory and warning["slowdown_in_s"] >= 1.0
+    prompt_id = run.wait_for(r"OPERATOR answers 'yes' \(POST /v1/prompts/(p-\w+)/answer\)", timeout_s=30.0).group(1)
+    prompt = httpx.get(f"{url}/v1/prompts/{prompt_id}", headers=headers, timeout=10).json()
+    assert prompt["source"] == "predictor" and prompt["trajectory_id"] == trajectory
+    assert prompt["state"] == "answered" and prompt["answer"] == "yes" and prompt["answered_via"].startswith("rest")
     assert run.wait() == 0, run.output
-    assert "simulated UR10e" in run.output and "publishing to udp://127.0.0.1:" in run.output
-    assert Path(trace).exists()
+    out = run.output
+    assert "simulated UR10e" in out and "publishing to udp://127.0.0.1:" in out and "demo summary:" in out
+    assert out.index("PREDICTOR WARNING") < out.index("OPERATOR answers 'yes'")
     from cellctl.trace import load_trace
 
     arrays, _meta = load_trace(trace)
     valid = arrays["human_valid"].astype(bool)  # the operator's datagrams arrived over UDP and validated
     assert valid.any() and np.isfinite(arrays["human_points"][valid]).all()
     assert arrays["human_points"].shape[1:] == (6, 3)  # torso, head, two arms of two capsules
-    assert math.isfinite(float(np.nanmax(arrays["alpha"])))
+    assert np.nanmax(arrays["alpha"]) > 0.5  # the robot moved
     audit = runs("audit", str(trace))
     assert audit.wait() == 0, audit.output
     assert "verdict: PASS" in audit.output
 
 
 @pytest.mark.slow
-def test_demo_trace_of_the_intrusion_passes_the_audit(runs, tmp_path):
-    """The README's main job with the operator walking into the path (~8 s) and out again (~15 s)."""
+def test_demo_trace_of_both_passes_passes_the_audit(runs, tmp_path):
+    """The README's main job for 30 s: pass 1 (warned; the operator steps back; no slowdown), pass 2 (warned;
+    the operator stays; the robot slows seconds after the warning, is held, resumes); the trace passes the audit."""
     trace = tmp_path / "demo.npz"
-    run = runs("demo", "--duration", "20", "--port", "0", "--status-interval", "1", "--trace", str(trace))
-    assert run.wait(120) == 0, run.output
-    stopped = re.search(r"stopped for a person (\d+\.\d) s", run.output)
-    assert stopped and float(stopped.group(1)) > 1.0, run.output  # the operator really blocked the robot
-    # issue 5's done criterion: the predictor warned the operator before the robot slowed for them
-    assert re.search(r"PREDICTOR WARNING \(trajectory \d+\)", run.output), run.output
-    assert re.search(r"slowed for a person \(α < 0\.9\): warned ahead on [1-9]", run.output), run.output
+    run = runs("demo", "--duration", "30", "--port", "0", "--status-interval", "1", "--trace", str(trace))
+    assert run.wait(150) == 0, run.output
+    out = run.output
+    held = re.search(r"of which stopped for a person (\d+\.\d) s and slowed (\d+\.\d) s", out)
+    assert held and float(held.group(1)) + float(held.group(2)) > 1.0, out  # the operator really held the robot
+    # issue 5's done criterion, with a lead that matters: the predictor warned seconds before the robot slowed
+    assert len(re.findall(r"PREDICTOR WARNING \(trajectory \d+\)", out)) >= 2, out
+    lead = re.search(r"slowed for a person \(α < 0\.9\): warned ahead on [1-9]\d* \(lead ([\d.]+)\.\.([\d.]+) s\)", out)
+    assert lead and float(lead.group(1)) >= 1.0, out
+    assert re.search(r"pass 1 \(trajectory \d+\): warned .*operator answered 'yes'", out), out
+    assert re.search(r"pass 2 \(trajectory \d+\): warned .*operator answered 'no'.*robot slowed down", out), out
     audit = runs("audit", str(trace))
     assert audit.wait() == 0, audit.output
     assert "verdict: PASS" in audit.output

@@ -18,18 +18,21 @@ from cellctl.tracking.udp import UdpHumanFeed
 from sim_backend.operator import (
     BODY_PARTS,
     Body,
+    DemoStage,
     Keyframe,
+    LiveOperator,
     OperatorPublisher,
     OperatorSource,
     Pose,
     ScriptedOperator,
+    body_capsules,
     demo_scene,
     make_scene,
     random_scene,
     reach,
 )
 
-# the demo's path (cellctl.demo): the tool sweeps across the front of the table
+# the path of `cellctl run --cycle` (cellctl.run): the tool sweeps across the front of the table
 SWEEP_A = np.array([math.pi - 0.6, -1.2, 1.9, -2.2708, -1.5708, 0.0])
 SWEEP_B = np.array([math.pi + 0.6, -1.2, 1.9, -2.2708, -1.5708, 0.0])
 
@@ -55,20 +58,53 @@ def test_scenes_are_deterministic():
     np.testing.assert_array_equal(r1.capsules_at(33.3)[0], r2.capsules_at(33.3)[0])
 
 
-def test_demo_scene_walks_into_the_robot_path_and_out_again():
-    kin = build_ur10e().workspace()
-    op = demo_scene()
+def min_separation_to_route(a_m: np.ndarray, b_m: np.ndarray, r_m: np.ndarray, kin, waypoints, steps=15) -> float:
+    best = math.inf
+    for q0, q1 in zip(waypoints, waypoints[1:], strict=False):
+        for w in np.linspace(0.0, 1.0, steps):
+            caps = kin.capsule_state(q0 + w * (q1 - q0))
+            pairs = capsule_pairs(caps.a_m, caps.b_m, caps.radius_m, a_m, b_m, r_m)
+            best = min(best, float(pairs.separation_m.min()))
+    return best
+
+
+def test_demo_scene_works_in_the_robot_path_steps_back_and_leaves():
+    """The clock-driven demo scene against cellctl demo's fetch route (to the left hand-over area)."""
+    from cellctl.demo import demo_route
+    from cellctl.loop import model_from_config
+
+    config = CellConfig()
+    model = model_from_config(config)
+    route = demo_route(config, model)
+    waypoints = np.array([route.park_rad, *route.fetch_rad])
+    kin = model.workspace()
+    op = demo_scene(stage=DemoStage.for_area(config.task.areas[route.area]))
 
     def separation(t: float) -> float:
         s = op.sample(t)
-        return min_separation_to_sweep(s.a_m, s.b_m, s.radius_m, kin)
+        return min_separation_to_route(s.a_m, s.b_m, s.radius_m, kin, waypoints)
 
-    assert separation(1.0) > 1.0  # at the shelf: far from the path
-    assert separation(9.0) < 0.35  # at the table, in front of the sweeping tool
-    assert separation(12.0) == 0.0  # the hand reaches into the swept space
-    assert separation(21.0) > 1.0  # out again, at the other shelf
-    assert separation(31.0) > 1.0  # periodic: the scene starts over
-    assert separation(42.0) == 0.0
+    assert separation(1.0) > 1.5  # at the shelf: far from the route
+    assert separation(5.0) < 0.3  # working at the hand-over area, where the robot puts its parts down
+    assert separation(9.0) > 1.2 and separation(12.0) > 1.2  # stepped back: clear of the whole route
+    assert separation(20.0) < 0.3  # back at work
+    assert separation(29.0) > 1.5  # gone to the shelf
+    assert separation(35.0) < 0.3  # periodic: the scene starts over
+
+
+def test_live_operator_is_redirected_from_where_it_is():
+    stage = DemoStage()
+    op = LiveOperator(stage.at_shelf())
+    arrive = op.walk(2.0, stage.working(op.body), stage.walk_speed_m_s)
+    assert arrive > 4.0
+    np.testing.assert_allclose(op.capsules_at(1.0)[0], op.capsules_at(2.0)[0])  # still at the shelf until 2 s
+    mid = op.pose_at(3.0)
+    back = op.go(3.0, stage.stepped_back(), stage.step_back_s)  # a new plan from mid-walk
+    assert back == pytest.approx(3.0 + stage.step_back_s)
+    assert op.pose_at(3.0) == mid and op.goal() == stage.stepped_back()
+    np.testing.assert_allclose(op.capsules_at(back + 1.0)[0], body_capsules(stage.stepped_back(), op.body)[0])
+    speeds = [np.linalg.norm(op.sample(float(t)).velocity_m_s, axis=1).max() for t in np.arange(0.0, 8.0, 0.05)]
+    assert max(speeds) < 2.0  # brisk, no jump where the plan changed
 
 
 def test_demo_scene_is_periodic_and_continuous():

@@ -34,6 +34,7 @@ def _forecast(config, model, path, human, certify=None, **kwargs):
     if certify is not None:
         fc.certify = certify
     hf = forecast_human(human, HumanModelParams.from_config(config))
+    kwargs.setdefault("engine", "python")  # these tests are of the Python pass (the reference and its skips)
     return fc.run(fc.table(path), kwargs.pop("s0", 0.0), kwargs.pop("qd0", np.zeros(6)), hf, **kwargs)
 
 
