@@ -234,7 +234,7 @@ class DemoDirector(Cycler):
         self.phase = "cue" if actor is not None else "fetch"
         self._ready_at: float | None = None
         self._cued_at = 0.0
-        self._leg: str | None = None  # the leg sent and not yet over
+        self._leg_kind: str | None = None  # the leg sent and not yet over
         self._leg_started = False
         self._leg_started_at: float | None = None
         self._leg_sent_at: float | None = None
@@ -274,7 +274,7 @@ class DemoDirector(Cycler):
             if record is not None and record.warning is None:
                 record.warning = {"stamp_s": event.stamp_s, "text": event.text, **data}
             return
-        if kind != "state" or self._leg is None:
+        if kind != "state" or self._leg_kind is None:
             return
         previous = data.get("previous")
         if not self.enabled:
@@ -282,7 +282,7 @@ class DemoDirector(Cycler):
         if event.state == "moving" and previous == "idle" and not self._leg_started:
             self._leg_started = True
             self._leg_started_at = self.clock()
-            if self._leg == "fetch":
+            if self._leg_kind == "fetch":
                 self.current.fetch_trajectory = data.get("trajectory_id")
                 self.current.fetch_start_s = event.stamp_s
                 self.say(f"DEMO pass {self.current.number}: the robot sets off to fetch parts from "
@@ -297,21 +297,22 @@ class DemoDirector(Cycler):
 
     # -- legs ----------------------------------------------------------------------------------
     def _run_leg(self, row: dict[str, Any], now: float) -> None:
-        if self._leg is None:
-            self._leg, self._leg_started, self._leg_sent_at, self._held_since = self.phase, False, None, None
+        if self._leg_kind is None:
+            self._leg_kind, self._leg_started, self._leg_sent_at, self._held_since = self.phase, False, None, None
         if not self._leg_started:
             if row["state"] == "idle" and (self._leg_sent_at is None or now - self._leg_sent_at >= self.retry_s):
-                waypoints = self.route.fetch_rad if self._leg == "fetch" else self.route.return_rad
-                self.loop.send(LoopCommand("path", now, source="demo", waypoints_rad=waypoints, detail=self._leg))
+                waypoints = self.route.fetch_rad if self._leg_kind == "fetch" else self.route.return_rad
+                self.loop.send(LoopCommand("path", now, source="demo", waypoints_rad=waypoints, detail=self._leg_kind))
                 self._leg_sent_at = now
                 self.legs_sent += 1
             return
         if self.actor is None:
             return
-        if self._leg == "fetch" and self.current.left_after_hold_s is None:
+        if self._leg_kind == "fetch" and self.current.left_after_hold_s is None:
             self._watch_hold(row, now)
-        elif self._leg == "return" and not self._next_cued and now - self._leg_started_at >= self.timing.walk_back_s:
-            self._cue_station(PassRecord(self.current.number + 1, _mood(self.current.number + 1)), now)
+        elif self._leg_kind == "return" and not self._next_cued:
+            if now - self._leg_started_at >= self.timing.walk_back_s:  # the robot is leaving the area
+                self._cue_station(PassRecord(self.current.number + 1, _mood(self.current.number + 1)), now)
 
     def _watch_hold(self, row: dict[str, Any], now: float) -> None:
         """Pass 2: once the robot has been held for ``hold_s``, the operator finishes and walks away."""
@@ -327,7 +328,7 @@ class DemoDirector(Cycler):
                      "the operator finishes and walks away to the shelf")  # fmt: skip
 
     def _leg_over(self, stamp_s: float) -> None:
-        leg, self._leg = self._leg, None
+        leg, self._leg_kind = self._leg_kind, None
         if leg == "fetch":
             self.current.fetch_end_s = stamp_s
             self.phase, self._next_cued = "return", False
@@ -729,7 +730,7 @@ def _narrative(route: DemoRoute, nominal_s: tuple[float, float], scene: str, tim
 
 def _demo_tokens(config: CellConfig) -> tuple[dict[str, set[str]], str | None]:
     """The web API's tokens: those of the environment, or else one printed for this run (viewer, operator)."""
-    from cellctl.voice_api.security import TokenError, parse_token_file, parse_token_spec
+    from cellctl.voice_api.security import TokenError, TokenStore, parse_token_file, parse_token_spec
 
     voice = config.voice
     tokens: dict[str, set[str]] = {}
@@ -744,6 +745,7 @@ def _demo_tokens(config: CellConfig) -> tuple[dict[str, set[str]], str | None]:
             except OSError as exc:
                 raise TokenError(f"${voice.token_file_env}: cannot read token file {path}: {exc.strerror}") from None
             tokens.update(parse_token_file(text, source=path))
+        TokenStore(tokens)  # what the web API will check: length, characters, scopes
     except TokenError as exc:
         raise ConfigError("voice.tokens", str(exc)) from None
     if tokens:

@@ -265,11 +265,11 @@ SHELF_B = (2.6, 1.8)
 class DemoStage:
     """Where the demo's operator works, steps back to and fetches things from (floor plan, base frame, metres).
 
-    The operator works at the table edge in front of a hand-over area (``area_xy_m``), hands on the
-    table (at ``hands_x_m``) — where the robot comes to put its parts down. Stepping back moves
-    them ``step_back_m`` (dx, dy) away, diagonally back from the table: far enough that the robot's
-    sweep across the table front no longer has to slow for them. ``shelf_xy_m`` is where they
-    come from and go to.
+    The operator works at the table edge in front of a hand-over area (``area_xy_m``, where the robot
+    puts its parts down), hands on the table at ``hands_x_m``: in the robot's way. Stepping back moves
+    them ``step_back_m`` (dx, dy), diagonally back from the table and away from its middle: far
+    enough that the robot's approach to the area no longer has to slow for them (``cellctl demo``'s
+    route; tests/unit/test_demo.py). ``shelf_xy_m`` is where they come from and go to.
     """
 
     area_xy_m: tuple[float, float] = (0.6, 0.45)  # task.areas "left" of the default config
@@ -355,7 +355,7 @@ class LiveOperator(ScriptedOperator):
         return end_s
 
     def walk(self, t_s: float, pose: Pose, speed_m_s: float) -> float:
-        """Turn towards ``pose`` and walk there at a mean speed; returns the arrival time."""
+        """Turn towards ``pose`` and walk there (peak speed ``speed_m_s``); returns the arrival time."""
         current = self.pose_at(t_s)
         self.keyframes = [Keyframe(t_s, current), *walk_frames(t_s, current, pose, speed_m_s)]
         return self.keyframes[-1].t_s

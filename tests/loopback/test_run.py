@@ -285,12 +285,12 @@ def test_killed_loop_process_the_watchdog_stops_the_simulated_arm(runs, tmp_path
 
 
 def test_demo_warns_seconds_ahead_and_the_operator_answers_over_rest(runs, tmp_path):
-    """The README's main job, its first pass (12 s): the operator works at the hand-over area, the robot sets
+    """The README's main job, its first pass (10 s): the operator works at the hand-over area, the robot sets
     off, the predictor (default settings) warns seconds before the slowdown would start (output, /v1/status,
     a prompt), the simulated operator answers it over REST; the trace passes the audit."""
     trace = tmp_path / "demo.npz"
-    run = runs("demo", "--duration", "12", "--port", "0", "--status-interval", "0.5", "--trace", str(trace),
-               env={"CELLCTL_TOKENS": ""})  # fmt: skip
+    run = runs("demo", "--duration", "10", "--reaction", "0.6", "--port", "0", "--status-interval", "0.5",
+               "--trace", str(trace), env={"CELLCTL_TOKENS": ""})  # fmt: skip
     token = run.wait_for(r"web API token for this demo \(viewer, operator\): (\S+)").group(1)
     url = run.web_url()
     headers = {"Authorization": f"Bearer {token}"}

@@ -275,3 +275,22 @@ def test_the_story_in_virtual_time_warns_seconds_ahead_then_the_operator_steps_b
         assert math.isfinite(took_s)
     finally:
         cell.close()
+
+
+def test_demo_tokens_come_from_the_environment_or_one_is_made_for_the_run(monkeypatch, tmp_path):
+    from cellctl.demo import _demo_tokens
+
+    monkeypatch.delenv("CELLCTL_TOKENS", raising=False)
+    monkeypatch.delenv("CELLCTL_TOKEN_FILE", raising=False)
+    tokens, printed = _demo_tokens(CONFIG)
+    assert printed is not None and tokens == {printed: {"viewer", "operator"}}
+    monkeypatch.setenv("CELLCTL_TOKENS", "tok-for-the-hmi-0123456789=viewer")
+    tokens, printed = _demo_tokens(CONFIG)
+    assert printed is None and tokens == {"tok-for-the-hmi-0123456789": {"viewer"}}
+    monkeypatch.setenv("CELLCTL_TOKENS", "short=viewer")
+    with pytest.raises(ConfigError, match="voice.tokens.*at least 16 characters"):
+        _demo_tokens(CONFIG)
+    monkeypatch.delenv("CELLCTL_TOKENS")
+    monkeypatch.setenv("CELLCTL_TOKEN_FILE", str(tmp_path / "missing"))
+    with pytest.raises(ConfigError, match="cannot read token file"):
+        _demo_tokens(CONFIG)
