@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sim_backend.arm import SimArm
+from sim_backend.connection import ReactorConnection
 from sim_backend.modes import RuntimeState, SafetyMode
 from sim_backend.reactor import Reactor
 
@@ -145,12 +146,10 @@ class Dashboard:
         return self.arm.program_name if self.arm.program is not None else "<unnamed>"
 
 
-class DashboardConnection:
+class DashboardConnection(ReactorConnection):
     def __init__(self, service: DashboardService, sock: socket.socket, addr: Any) -> None:
-        self.service, self.sock, self.addr = service, sock, addr
+        super().__init__(service, sock, addr)
         self.buffer = bytearray()
-        self.out = bytearray()
-        self.closed = False
         self.quitting = False
         self.send_line(GREETING)
 
@@ -158,12 +157,8 @@ class DashboardConnection:
         return f"<dashboard client {self.addr}>"
 
     def on_readable(self) -> None:
-        try:
-            data = self.sock.recv(4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self.close(f"receive failed: {exc}")
+        data = self.receive(4096)
+        if data is None:
             return
         if not data:
             self.close("the client closed the connection")
@@ -196,35 +191,8 @@ class DashboardConnection:
         self.out += text.encode("latin-1", "replace") + b"\n"
         self.on_writable()
 
-    def on_writable(self) -> None:
-        if self.closed:
-            return
-        if self.out:
-            try:
-                sent = self.sock.send(self.out)
-                del self.out[:sent]
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError as exc:
-                self.close(f"send failed: {exc}")
-                return
-        if self.quitting and not self.out:
-            self.close("quit")
-            return
-        self.service.reactor.want_write(self.sock, self, bool(self.out))
-
-    def close(self, reason: str) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        log.info("%r closed: %s", self, reason)
-        self.service.reactor.unregister(self.sock)
-        if self in self.service.connections:
-            self.service.connections.remove(self)
-        try:
-            self.sock.close()
-        except OSError:
-            pass
+    def finished(self) -> bool:
+        return self.quitting and not self.out
 
 
 class DashboardService:

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from cellctl.driver.codec import MessageLevel
 from sim_backend.arm import ProgramRejected
+from sim_backend.connection import ReactorConnection
 from sim_backend.program import UnsupportedProgram, recognise_program
 from sim_backend.reactor import Reactor
 
@@ -45,27 +46,22 @@ class ScriptEvent:
     reason: str
 
 
-class ScriptConnection:
+class ScriptConnection(ReactorConnection):
     """One client on a script port."""
 
     def __init__(self, service: ScriptService, sock: socket.socket, addr: Any, port: int) -> None:
-        self.service, self.sock, self.addr, self.port = service, sock, addr, port
+        super().__init__(service, sock, addr)
+        self.port = port
         self.partial = ""  # bytes after the last newline
         self.block: list[str] | None = None  # lines of the program being received
         self.block_bytes = 0
-        self.out = bytearray()
-        self.closed = False
 
     def __repr__(self) -> str:
         return f"<script client {self.addr} on :{self.port}>"
 
     def on_readable(self) -> None:
-        try:
-            data = self.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self.close(f"receive failed: {exc}")
+        data = self.receive(65536)
+        if data is None:
             return
         if not data:
             self._lines([self.partial] if self.partial else [])
@@ -112,34 +108,6 @@ class ScriptConnection:
             return  # not reading its replies: drop them, never block the controller
         self.out += data
         self.on_writable()
-
-    def on_writable(self) -> None:
-        if self.closed:
-            return
-        if self.out:
-            try:
-                sent = self.sock.send(self.out)
-                del self.out[:sent]
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError as exc:
-                self.close(f"send failed: {exc}")
-                return
-        self.service.reactor.want_write(self.sock, self, bool(self.out))
-
-    def close(self, reason: str) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        log.info("%r closed: %s", self, reason)
-        self.service.reactor.unregister(self.sock)
-        if self in self.service.connections:
-            self.service.connections.remove(self)
-        try:
-            self.sock.close()
-        except OSError:
-            pass
-
 
 class ScriptService:
     """The script ports: program delivery and the minimal primary-interface stream."""
