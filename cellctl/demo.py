@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.child import ChildHandle
 from cellctl.config import CellConfig, ConfigError, load_config
 from cellctl.messages import LoopCommand
 from cellctl.run import EXIT_START_FAILED, Cell, Cycler, RunOptions, run_cell
@@ -755,7 +756,7 @@ def _demo_tokens(config: CellConfig) -> tuple[dict[str, set[str]], str | None]:
 
 
 # ---------------------------------------------------------------------------------- child processes
-class ChildProcess:
+class ChildProcess(ChildHandle):
     """A helper process (spawned) that reports one ready message, then runs until stopped.
 
     The child ignores SIGINT (the supervisor stops the robot first), ends on SIGTERM, and ends
@@ -787,26 +788,6 @@ class ChildProcess:
             raise RuntimeError(f"the {self.name} failed to start: {value}")
         return value
 
-    @property
-    def pid(self) -> int | None:
-        return self._process.pid if self._process is not None else None
-
-    @property
-    def exitcode(self) -> int | None:
-        return self._process.exitcode if self._process is not None else None
-
-    def is_alive(self) -> bool:
-        return self._process is not None and self._process.is_alive()
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        if self._process is None:
-            return
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(timeout_s)
-        if self._process.is_alive():
-            self._process.kill()
-            self._process.join(5.0)
 
 
 def _child_main(target: Any, args: tuple, ready: Any, parent_pid: int) -> None:

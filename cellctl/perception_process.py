@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cellctl.channels import Channel, ChannelError
+from cellctl.child import ChildHandle
 from cellctl.config import CellConfig
 from cellctl.messages import FusedCommand, FusedId, GestureEvent, LoopCommand
 
@@ -224,7 +225,7 @@ def perception_process_main(spec: PerceptionSpec, ready: Any) -> None:
     log.info("perception stopping: %s", stats)
 
 
-class PerceptionProcess:
+class PerceptionProcess(ChildHandle):
     """The perception process, spawned early (torch imports while the robot connects), then awaited."""
 
     name = "perception process"
@@ -260,26 +261,6 @@ class PerceptionProcess:
         self.description = text
         return text
 
-    @property
-    def pid(self) -> int | None:
-        return self._process.pid if self._process is not None else None
-
-    @property
-    def exitcode(self) -> int | None:
-        return self._process.exitcode if self._process is not None else None
-
-    def is_alive(self) -> bool:
-        return self._process is not None and self._process.is_alive()
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        if self._process is None:
-            return
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(timeout_s)
-        if self._process.is_alive():
-            self._process.kill()
-            self._process.join(5.0)
 
 
 __all__ = ["LOOP_KIND_OF", "Perception", "PerceptionChannels", "PerceptionProcess", "PerceptionSpec",

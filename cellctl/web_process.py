@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cellctl.channels import Channel, ChannelError
+from cellctl.child import ChildHandle
 from cellctl.config import CellConfig
 from cellctl.messages import FusedCommand, GestureEvent, LoopCommand, PredictorWarning, VoiceInput
 from cellctl.telemetry import STATUS_NAMES, TelemetryHandle, TelemetryReader
@@ -320,7 +321,7 @@ def _watch_parent(parent_pid: int, server: Any) -> None:
         time.sleep(0.5)
 
 
-class WebProcess:
+class WebProcess(ChildHandle):
     """The web API in its own process; ``start()`` returns once it answers /healthz."""
 
     def __init__(self, config: CellConfig, channels: WebChannels, info: CellInfo, host: str | None = None,
@@ -361,31 +362,6 @@ class WebProcess:
         self.kill()
         raise RuntimeError(f"the web process did not answer /healthz within {timeout_s:.0f} s")
 
-    @property
-    def pid(self) -> int | None:
-        return self._process.pid if self._process is not None else None
-
-    @property
-    def exitcode(self) -> int | None:
-        return self._process.exitcode if self._process is not None else None
-
-    def is_alive(self) -> bool:
-        return self._process is not None and self._process.is_alive()
-
-    def stop(self, timeout_s: float = 5.0) -> int | None:
-        """SIGTERM (graceful), then kill after ``timeout_s``."""
-        if self._process is None:
-            return None
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(timeout_s)
-        self.kill()
-        return self._process.exitcode
-
-    def kill(self) -> None:
-        if self._process is not None and self._process.is_alive():
-            self._process.kill()
-            self._process.join(5.0)
 
 
 def _healthy(host: str, port: int) -> bool:
