@@ -424,6 +424,46 @@ def _report(n_pairs, sep, approach, v_lim, alpha, kind, feasible, overridden, pa
 
 # ---------------------------------------------------------------------------------- entry point
 @njit(cache=True)
+def _bad_input(x, check_q, out):
+    """The reference's input checks, in its order: non-finite q (when ``check_q``) or q̇, d. True ⇒ ``out`` set."""
+    if check_q:
+        s_q = 0.0
+        for j in range(6):
+            s_q += x[j]
+        if not math.isfinite(s_q):
+            out[O_KIND] = KIND_SOLVER_ERROR
+            out[O_REASON] = REASON_BAD_Q
+            return True
+    s_v = 0.0
+    for j in range(6, 18):
+        s_v += x[j] * x[j]
+    if not math.isfinite(s_v):
+        out[O_KIND] = KIND_SOLVER_ERROR
+        out[O_REASON] = REASON_BAD_QD
+        return True
+    return False
+
+
+@njit(cache=True)
+def _rows_and_decide(x, model, a, b, radius, inv_len_sq, vo, w, human, has_v, latched,
+                     sep, gap, lam, approach, v_lim, out):
+    """All pair rows from the capsules' world state, then the policy and the LP into ``out``."""
+    qd = x[6:12]
+    d = x[12:18]
+    prm = model[M_PRM:M_PRM + N_PARAMS]
+    qd_max = model[M_QD_MAX:M_QD_MAX + 6]
+    qdd_dt = model[M_QDD_DT:M_QDD_DT + 6]
+    n_pairs = a.shape[0] * human.shape[0]
+    if n_pairs > 0:
+        dot = pair_rows(a, b, radius, inv_len_sq, vo, w, human, has_v, prm, sep, gap, lam, approach, v_lim)
+        if math.isnan(dot):  # v_lim is never NaN
+            out[O_KIND] = KIND_SOLVER_ERROR
+            out[O_REASON] = REASON_NAN
+            return
+    decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latched, out)
+
+
+@njit(cache=True)
 def evaluate(use_fk, x, model, caps, human, has_v, latched, out):
     """One full evaluation: capsules, all pairs, the policy and the LP (the only compiled entry point).
 
@@ -434,28 +474,8 @@ def evaluate(use_fk, x, model, caps, human, has_v, latched, out):
     :data:`C_JV`, :data:`C_JW`; Jacobians row-major 3 × 6).
     """
     out[O_LATCHED] = 1.0 if latched else 0.0
-    # Input checks of the reference, in its order (shapes are checked by the caller).
-    if use_fk:
-        s_q = 0.0
-        for j in range(6):
-            s_q += x[j]
-        if not math.isfinite(s_q):
-            out[O_KIND] = KIND_SOLVER_ERROR
-            out[O_REASON] = REASON_BAD_Q
-            return
-    s_v = 0.0
-    for j in range(6, 18):
-        s_v += x[j] * x[j]
-    if not math.isfinite(s_v):
-        out[O_KIND] = KIND_SOLVER_ERROR
-        out[O_REASON] = REASON_BAD_QD
+    if _bad_input(x, use_fk, out):  # shapes are checked by the caller
         return
-    q = x[0:6]
-    qd = x[6:12]
-    d = x[12:18]
-    prm = model[M_PRM:M_PRM + N_PARAMS]
-    qd_max = model[M_QD_MAX:M_QD_MAX + 6]
-    qdd_dt = model[M_QDD_DT:M_QDD_DT + 6]
     if use_fk:
         n_r = (model.shape[0] - M_CAPS) // N_CAP_COLS
     else:
@@ -467,20 +487,13 @@ def evaluate(use_fk, x, model, caps, human, has_v, latched, out):
     radius = np.empty(n_r)
     inv_len_sq = np.empty(n_r)
     if use_fk:
-        table = model[M_CAPS:M_CAPS + n_r * N_CAP_COLS].reshape((n_r, N_CAP_COLS))
         body = np.empty(n_r, dtype=np.int64)
         a_local = np.empty((n_r, 3))
         b_local = np.empty((n_r, 3))
-        for r in range(n_r):
-            body[r] = int(table[r, MC_BODY])
-            for c in range(3):
-                a_local[r, c] = table[r, MC_A + c]
-                b_local[r, c] = table[r, MC_B + c]
-            radius[r] = table[r, MC_R]
-            inv_len_sq[r] = table[r, MC_INV]
+        unpack_model(model, body, a_local, b_local, radius, inv_len_sq)
         jp_rot = model[M_JP_ROT:M_JP_ROT + 54].reshape((6, 3, 3))
         jp_pos = model[M_JP_POS:M_JP_POS + 18].reshape((6, 3))
-        fk_capsules(q, d, jp_rot, jp_pos, body, a_local, b_local, a, b, vo, w)
+        fk_capsules(x[0:6], x[12:18], jp_rot, jp_pos, body, a_local, b_local, a, b, vo, w)
     else:
         jv = np.empty((n_r, 3, 6))
         jw = np.empty((n_r, 3, 6))
@@ -493,20 +506,15 @@ def evaluate(use_fk, x, model, caps, human, has_v, latched, out):
                     jw[r, c, j] = caps[r, C_JW + 6 * c + j]
             radius[r] = caps[r, C_R]
             inv_len_sq[r] = caps[r, C_INV]
-        body_motion(jv, jw, d, vo, w)
+        body_motion(jv, jw, x[12:18], vo, w)
     n_pairs = n_r * human.shape[0]
     sep = np.empty(n_pairs)
     gap = np.empty(n_pairs)
     lam = np.empty(n_pairs)
     approach = np.empty(n_pairs)
     v_lim = np.empty(n_pairs)
-    if n_pairs > 0:
-        dot = pair_rows(a, b, radius, inv_len_sq, vo, w, human, has_v, prm, sep, gap, lam, approach, v_lim)
-        if math.isnan(dot):  # v_lim is never NaN
-            out[O_KIND] = KIND_SOLVER_ERROR
-            out[O_REASON] = REASON_NAN
-            return
-    decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latched, out)
+    _rows_and_decide(x, model, a, b, radius, inv_len_sq, vo, w, human, has_v, latched,
+                     sep, gap, lam, approach, v_lim, out)
 
 
 # ---------------------------------------------------------------------------------- allocation-free entry (predictor)
@@ -528,40 +536,16 @@ def unpack_model(model, body, a_local, b_local, radius, inv_len_sq):
 @njit(cache=True)
 def evaluate_fk_into(x, model, body, a_local, b_local, radius, inv_len_sq, a, b, vo, w, human, has_v, latched,
                      sep, gap, lam, approach, v_lim, out):
-    """:func:`evaluate` with ``use_fk = True``, step for step (the same checks in the same order, the same
-    :func:`fk_capsules`, :func:`pair_rows` and :func:`decide`), writing into caller-owned work arrays
-    instead of allocating them: for a compiled caller that evaluates many steps (the predictor's forecast
-    loop). ``body``…``inv_len_sq`` from :func:`unpack_model`; ``a``, ``b``, ``vo``, ``w`` (R, 3) and
-    ``sep``…``v_lim`` (R·H,) are scratch. Cross-checked against :func:`evaluate` in the predictor's tests."""
+    """:func:`evaluate` with ``use_fk = True`` (the same :func:`_bad_input`, :func:`fk_capsules` and
+    :func:`_rows_and_decide`), writing into caller-owned work arrays instead of allocating them: for a
+    compiled caller that evaluates many steps (the predictor's forecast loop). ``body``…``inv_len_sq``
+    from :func:`unpack_model`; ``a``, ``b``, ``vo``, ``w`` (R, 3) and ``sep``…``v_lim`` (R·H,) are
+    scratch. Cross-checked against :func:`evaluate` in the predictor's tests."""
     out[O_LATCHED] = 1.0 if latched else 0.0
-    s_q = 0.0
-    for j in range(6):
-        s_q += x[j]
-    if not math.isfinite(s_q):
-        out[O_KIND] = KIND_SOLVER_ERROR
-        out[O_REASON] = REASON_BAD_Q
+    if _bad_input(x, True, out):
         return
-    s_v = 0.0
-    for j in range(6, 18):
-        s_v += x[j] * x[j]
-    if not math.isfinite(s_v):
-        out[O_KIND] = KIND_SOLVER_ERROR
-        out[O_REASON] = REASON_BAD_QD
-        return
-    q = x[0:6]
-    qd = x[6:12]
-    d = x[12:18]
-    prm = model[M_PRM:M_PRM + N_PARAMS]
-    qd_max = model[M_QD_MAX:M_QD_MAX + 6]
-    qdd_dt = model[M_QDD_DT:M_QDD_DT + 6]
     jp_rot = model[M_JP_ROT:M_JP_ROT + 54].reshape((6, 3, 3))
     jp_pos = model[M_JP_POS:M_JP_POS + 18].reshape((6, 3))
-    fk_capsules(q, d, jp_rot, jp_pos, body, a_local, b_local, a, b, vo, w)
-    n_pairs = a.shape[0] * human.shape[0]
-    if n_pairs > 0:
-        dot = pair_rows(a, b, radius, inv_len_sq, vo, w, human, has_v, prm, sep, gap, lam, approach, v_lim)
-        if math.isnan(dot):  # v_lim is never NaN
-            out[O_KIND] = KIND_SOLVER_ERROR
-            out[O_REASON] = REASON_NAN
-            return
-    decide(n_pairs, sep, gap, approach, v_lim, qd, d, qd_max, qdd_dt, prm, latched, out)
+    fk_capsules(x[0:6], x[12:18], jp_rot, jp_pos, body, a_local, b_local, a, b, vo, w)
+    _rows_and_decide(x, model, a, b, radius, inv_len_sq, vo, w, human, has_v, latched,
+                     sep, gap, lam, approach, v_lim, out)
